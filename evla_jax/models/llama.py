@@ -18,6 +18,10 @@ Parameter layout vs transformers' LlamaForCausalLM (PyTorch -> here), for the im
   scan_layers=True: every layer array is STACKED on a new axis 0 ("L ..."), i.e. kernel "L in out";
   scan_layers=False: layers is an nnx.List, paths layers.<i>.<...> with unstacked arrays.
   HF's q_proj/k_proj weights are already permuted for rotate-half RoPE: copy them unchanged.
+Inference layouts (config.fused_projections / weight_quant; built by inference.prepare_inference,
+never imported or trained): self_attn.qkv_proj.kernel "in (N+2K)*H" = [q | k | v] along out,
+mlp.gate_up_proj.kernel "in 2F" = [gate | up]; with weight_quant, each of these Linears is a
+quant.QuantLinear (qweight "out in" 8-bit, w_scale "out").
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from flax import nnx
 
 from evla_jax.models import layers
 from evla_jax.models.lora import Linear
+from evla_jax.models.quant import QuantLinear
 
 
 def rope_cos_sin(positions, head_dim: int, theta: float):
@@ -52,16 +57,26 @@ class LlamaAttention(nnx.Module):
         self.head_dim = cfg.llm_width // cfg.llm_heads
         self.impl = cfg.attention_impl
         d, hd = cfg.llm_width, self.head_dim
-        self.q_proj = lin(d, self.n_heads * hd)
-        self.k_proj = lin(d, self.n_kv * hd)
-        self.v_proj = lin(d, self.n_kv * hd)
+        self.fused = cfg.fused_projections
+        if self.fused:  # one matmul for q|k|v (inference layout, see inference.py)
+            self.qkv_proj = lin(d, (self.n_heads + 2 * self.n_kv) * hd)
+        else:
+            self.q_proj = lin(d, self.n_heads * hd)
+            self.k_proj = lin(d, self.n_kv * hd)
+            self.v_proj = lin(d, self.n_kv * hd)
         self.o_proj = lin(self.n_heads * hd, d)
 
     def __call__(self, x, cos, sin, kv_lengths):
         b, s, _ = x.shape
-        q = self.q_proj(x).reshape(b, s, self.n_heads, self.head_dim)
-        k = self.k_proj(x).reshape(b, s, self.n_kv, self.head_dim)
-        v = self.v_proj(x).reshape(b, s, self.n_kv, self.head_dim)
+        if self.fused:
+            nq, nk = self.n_heads * self.head_dim, self.n_kv * self.head_dim
+            qkv = self.qkv_proj(x)
+            q, k, v = qkv[..., :nq], qkv[..., nq: nq + nk], qkv[..., nq + nk:]
+        else:
+            q, k, v = self.q_proj(x), self.k_proj(x), self.v_proj(x)
+        q = q.reshape(b, s, self.n_heads, self.head_dim)
+        k = k.reshape(b, s, self.n_kv, self.head_dim)
+        v = v.reshape(b, s, self.n_kv, self.head_dim)
         q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
         y = layers.attention(q, k, v, implementation=self.impl, kv_lengths=kv_lengths)
         return self.o_proj(y.reshape(b, s, self.n_heads * self.head_dim))
@@ -69,12 +84,22 @@ class LlamaAttention(nnx.Module):
 
 class LlamaMLP(nnx.Module):
     def __init__(self, cfg, *, lin):
-        self.gate_proj = lin(cfg.llm_width, cfg.llm_mlp_dim)
-        self.up_proj = lin(cfg.llm_width, cfg.llm_mlp_dim)
+        self.fused = cfg.fused_projections
+        if self.fused:  # one matmul for gate|up (inference layout)
+            self.gate_up_proj = lin(cfg.llm_width, 2 * cfg.llm_mlp_dim)
+        else:
+            self.gate_proj = lin(cfg.llm_width, cfg.llm_mlp_dim)
+            self.up_proj = lin(cfg.llm_width, cfg.llm_mlp_dim)
         self.down_proj = lin(cfg.llm_mlp_dim, cfg.llm_width)
 
     def __call__(self, x):
-        return self.down_proj(layers.silu(self.gate_proj(x)) * self.up_proj(x))
+        if self.fused:
+            gu = self.gate_up_proj(x)
+            f = gu.shape[-1] // 2
+            g, u = gu[..., :f], gu[..., f:]
+        else:
+            g, u = self.gate_proj(x), self.up_proj(x)
+        return self.down_proj(layers.silu(g) * u)
 
 
 class DecoderLayer(nnx.Module):
@@ -82,6 +107,8 @@ class DecoderLayer(nnx.Module):
 
     def __init__(self, cfg, *, init: layers.ParamInit, stack: tuple = ()):
         def lin(i, o):
+            if cfg.weight_quant:
+                return QuantLinear(i, o, mode=cfg.weight_quant, dtype=cfg.dtype, stack=stack)
             return Linear(i, o, init=init, use_bias=False, lora_rank=cfg.lora_rank,
                           lora_alpha=cfg.lora_alpha, dtype=cfg.dtype, param_dtype=cfg.param_dtype,
                           kernel_init="normal", stack=stack)

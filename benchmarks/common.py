@@ -1,0 +1,89 @@
+"""Shared by the benchmark scripts: random weights of sane scale in OUR model, and the parity
+metrics (KL of the LM-head distributions, relative errors) used to compare two implementations.
+Importing this module does not touch the JAX backend (scripts set their XLA env first)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+
+# ---------------------------------------------------------------- random weights in our model
+def _scale_rule(path: tuple, shape: tuple):
+    """(mean, std) of one parameter, by name (same scales as torch_reference.randomize_)."""
+    name = path[-1]
+    if name == "scale":
+        return 1.0, 0.1
+    if name == "gamma":
+        return 0.3, 0.1
+    if name == "bias":
+        return 0.0, 0.1
+    if name == "lora_a":
+        return 0.0, 1.0 / shape[-1]
+    if name == "lora_b":
+        return 0.0, 0.05
+    if name == "kernel":
+        fan_in = int(np.prod(shape[-4:-1])) if path[-2] == "patch_embed" else shape[-2]
+        return 0.0, 1.0 / np.sqrt(fan_in)
+    if name == "lm_head":
+        return 0.0, 1.0 / np.sqrt(shape[0])
+    return 0.0, 0.5  # embed_tokens, pos_embed, cls/reg tokens
+
+
+def random_state(cfg, seed: int):
+    """(graphdef, state) with random values: drawn on the host for small models (no compiles), on
+    the device for large ones (one small jitted draw per distinct shape; 7B never visits the host)."""
+    abstract = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
+    graphdef, astate = nnx.split(abstract)
+    leaves = list(nnx.to_flat_state(astate))
+    n_params = sum(int(np.prod(v.get_value().shape)) for _, v in leaves)
+    host = n_params < 200e6
+    g = np.random.default_rng(seed)
+    key = jax.random.key(seed, impl="unsafe_rbg")  # XLA's RngBitGenerator: cheap to compile
+    draw = jax.jit(lambda k, m, s, shape, dtype: (m + s * jax.random.normal(k, shape, jnp.float32)).astype(dtype),
+                   static_argnums=(3, 4))
+    flat = {}
+    for i, (p, v) in enumerate(leaves):
+        sds = v.get_value()
+        m, s = _scale_rule(p, sds.shape)
+        if host:
+            x = jax.device_put((m + s * g.standard_normal(sds.shape, dtype=np.float32)).astype(sds.dtype))
+        else:
+            x = draw(jax.random.fold_in(key, i), m, s, tuple(sds.shape), sds.dtype)
+        flat[p] = v.replace(x)
+    return graphdef, nnx.from_flat_state(flat)
+
+
+# ---------------------------------------------------------------- metrics
+def _log_softmax(x):
+    x = np.asarray(x, np.float64)
+    x = x - x.max(-1, keepdims=True)
+    return x - np.log(np.exp(x).sum(-1, keepdims=True))
+
+
+def kl(ref_logits, logits) -> tuple[float, float]:
+    """(mean, max) over rows of KL(softmax(ref) || softmax(ours)), in nats."""
+    lp, lq = _log_softmax(ref_logits), _log_softmax(logits)
+    k = (np.exp(lp) * (lp - lq)).sum(-1)
+    return float(k.mean()), float(k.max())
+
+
+def rel(a, b) -> float:
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return float(np.linalg.norm(a - b) / max(np.linalg.norm(b), 1e-30))
+
+
+def compare(ours: dict, ref: dict, vocab: int) -> dict:
+    lo = vocab - 256
+    n = ref["disc_ids"].size
+    kl_full = kl(ref["logits"], ours["logits"])
+    kl_bins = kl(ref["logits"][:, :-1, lo:vocab], ours["logits"][:, :-1, lo:vocab])
+    return dict(kl_mean=kl_full[0], kl_max=kl_full[1], kl_bins_mean=kl_bins[0], kl_bins_max=kl_bins[1],
+                cont_rel=rel(ours["cont_actions"], ref["cont_actions"]),
+                cont_max_abs=float(np.abs(ours["cont_actions"] - ref["cont_actions"]).max()),
+                ids_equal=float((ours["disc_ids"] == ref["disc_ids"]).sum() / n),
+                vision_rel=rel(ours["vision_features"], ref["vision_features"]),
+                projector_rel=rel(ours["projected"], ref["projected"]),
+                final_rel=rel(ours["llm_final"], ref["llm_final"]))
