@@ -54,6 +54,15 @@ VARIANTS = {
     "int8": dict(prepare=dict(unroll=True, fuse=True, quant_mode="int8"), attention="keep"),
     "int8-cudnn": dict(prepare=dict(unroll=True, fuse=True, quant_mode="int8"), attention="cudnn"),
 }
+# "<variant>-nocb": the same compiled without XLA's command buffers (CUDA graphs). With them, each
+# call re-records / updates one graph of ~1,200 kernels on the host before the GPU starts (the
+# first profile showed ~3 ms of host time per call, serial with the GPU); without them the host
+# launches kernels while the GPU runs the earlier ones.
+NO_COMMAND_BUFFERS = {"xla_gpu_enable_command_buffer": ""}
+VARIANTS.update({f"{k}-nocb": dict(v, options=NO_COMMAND_BUFFERS) for k, v in list(VARIANTS.items())})
+# Custom-call targets / kernel kinds counted in each compiled program (which kernels XLA chose).
+HLO_MARKERS = {"cublas_gemm": "__cublas$gemm", "cublaslt": "__cublas$lt$matmul", "cublaslt_fp8": "$lt$matmul$f8",
+               "cudnn_fmha": "__cudnn$fmha", "triton_gemm": "__triton_gemm", "command_buffer": "command_buffer"}
 
 
 def device_name() -> str:
@@ -188,8 +197,14 @@ def bench_jax(a, batches, more_batches, variants, log):
                     continue
                 ada = ah.AdaHorizonState.zeros((b,))
                 t = time.perf_counter()
-                compiled = policy.lower(leaves, obs_sets[b][0], ada).compile()
+                compiled = policy.lower(leaves, obs_sets[b][0], ada).compile(
+                    compiler_options=VARIANTS[name].get("options") or None)
                 compile_s = time.perf_counter() - t
+                try:
+                    text = compiled.as_text()
+                    hlo = {k: text.count(m) for k, m in HLO_MARKERS.items()}
+                except Exception:  # as_text is best effort
+                    hlo = {}
                 cost = compiled.cost_analysis()
                 cost = (cost[0] if isinstance(cost, (list, tuple)) else cost) or {}
                 args = [(leaves, o, ada) for o in obs_sets[b]]
@@ -198,7 +213,7 @@ def bench_jax(a, batches, more_batches, variants, log):
                            p90_ms=p90 * 1e3, dispatch_ms=disp * 1e3, runs=n, chunks_per_s=b / med,
                            actions_per_s=b * cfg.chunk_len / med, compile_s=compile_s, prepare_s=prep_s,
                            weights_gib=weight_gib, peak_gib=_peak_gib(), flops=float(cost.get("flops", 0.0)),
-                           bytes_accessed=float(cost.get("bytes accessed", 0.0)))
+                           bytes_accessed=float(cost.get("bytes accessed", 0.0)), hlo=hlo)
                 rows.append(row)
                 log(row)
                 if b == batches[0] and name not in parity:
@@ -392,6 +407,8 @@ def main(argv=None):
     log = lambda *x: print(*x, flush=True)  # noqa: E731
 
     if a.torch_from:
+        # the config / fake observations import JAX: keep it off the GPU that PyTorch measures on
+        os.environ["JAX_PLATFORMS"] = "cpu"
         rows = bench_torch(a, batches + [b for b in more if b not in batches], log)
         import torch
 
