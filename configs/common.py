@@ -23,6 +23,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.shuffle_buffer = 10_000
     c.data.augment = True
     c.data.fake = False  # synthetic batches of the right shapes (throughput runs, no dataset needed)
+    # "rlds": datasets under data_dir (TensorFlow reads them); "memory": the sim expert's episodes
+    # collected in this process into RAM (config.collect; no TensorFlow, nothing written)
+    c.data.source = "rlds"
 
     c.loss = ml_collections.ConfigDict()
     c.loss.l1_weight = 1.0

@@ -4,6 +4,7 @@
   python train.py --config=configs/sim.py            # CPU-sized model (:cpu); resumes if interrupted
   python train.py --config=configs/sim.py:gpu        # the `small` model, longer schedule, for a GPU
   python train.py --config=configs/sim.py:debug      # the tiny model, a few steps (tests)
+  python train.py --config=configs/sim.py:gpu --config.data.source=memory   # collect into RAM, no TF
 """
 
 from configs.common import base_config
@@ -20,7 +21,8 @@ def get_config(variant: str = "cpu"):
     c.data.shuffle_buffer = 2000
     c.data.augment = True
 
-    c.collect = dict(enabled=True, suite="real", episodes=20, image_size=112)
+    # tasks: "" = the whole suite, else comma-separated names; num_envs: expert episodes per batch
+    c.collect = dict(enabled=True, suite="real", episodes=20, image_size=112, tasks="", num_envs=16)
 
     c.optim.lr = 3e-4
     c.optim.schedule = "cosine"

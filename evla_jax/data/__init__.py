@@ -1,4 +1,5 @@
-"""RLDS data pipeline: dataset configs, the resumable loader, statistics, the episode writer.
+"""RLDS data pipeline: dataset configs, the resumable loader, statistics, the episode writer, and
+in-memory datasets (memory.py) that the same loader serves without TensorFlow.
 
 Importing this package imports no TensorFlow; the names below load their module on first use, so
 `from evla_jax.data import make_dataset` pulls TensorFlow in (hidden from accelerators) while
@@ -19,6 +20,8 @@ _LAZY = {
     "load_statistics": "statistics",
     "save_statistics": "statistics",
     "EpisodeWriter": "write",
+    "MemoryDataset": "memory",
+    "make_memory_dataset": "memory",
     "make_fake_libero": "testing",
 }
 

@@ -1,4 +1,6 @@
-"""The training loader: RLDS datasets (a weighted mixture) -> batches of NumPy arrays.
+"""The training loader: RLDS datasets (a weighted mixture) -> batches of NumPy arrays. The same
+iterator serves episodes held in memory (memory.py: `make_memory_dataset`), with identical batches
+for identical episodes.
 
   it = make_dataset([("libero_spatial_no_noops", 1.0)], data_dir, batch_size=8, chunk=8, seed=0,
                     image_size=224)
@@ -16,7 +18,8 @@ Batch (B = batch_size // host_count on each host):
 
 Order: trajectory transforms per episode (gripper, proprio, chunks; trajectory.py), a deterministic
 resumable shuffle (sampler.py), then frame transforms (decode + resize; TensorFlow on the host,
-hidden from accelerators). `prefetch_to_device` moves batches to the accelerator ahead of use.
+hidden from accelerators, for RLDS; in-memory frames are raw already). `prefetch_to_device` moves
+batches to the accelerator ahead of use.
 """
 
 from __future__ import annotations
@@ -28,7 +31,6 @@ from typing import Dict, Iterator, List, Optional, Sequence, Union
 
 import numpy as np
 
-from evla_jax.data._tf import tf as _tf
 from evla_jax.data.datasets import PROPRIO_DIM, DatasetSpec, get_spec
 from evla_jax.data.rlds import RLDSDataset
 from evla_jax.data.sampler import DatasetStream, Exhausted, Mixture, host_episodes
@@ -50,32 +52,16 @@ def _normalize_specs(specs_with_weights):
     return out
 
 
-def _decoder(size: Optional[int]):
-    """encoded images -> "N S S 3" uint8 (dlimp's resize_image: lanczos3, antialiased, rounded)."""
-    tf = _tf()
-
-    def one(x):
-        im = tf.io.decode_image(x, channels=3, expand_animations=False)
-        if size is None:
-            return im
-        r = tf.image.resize(im, (size, size), method="lanczos3", antialias=True)
-        return tf.cast(tf.clip_by_value(tf.round(r), 0, 255), tf.uint8)
-
-    spec = tf.TensorSpec([size, size, 3] if size else [None, None, 3], tf.uint8)
-
-    @tf.function(input_signature=[tf.TensorSpec([None], tf.string)])
-    def decode(b):
-        return tf.map_fn(one, b, fn_output_signature=spec)
-
-    return lambda blobs: decode(tf.constant(blobs)).numpy()
-
-
 class DataIterator:
     """Iterator of batches with a resumable position; see the module docstring."""
 
-    def __init__(self, specs, data_dir, split, batch_size, chunk, seed, image_size, shuffle_buffer,
+    def __init__(self, specs, open_dataset, split, batch_size, chunk, seed, image_size, shuffle_buffer,
                  host_index, host_count, resume_from, wrist, shuffle, num_epochs, prefetch,
                  statistics):
+        """`open_dataset(spec, wrist)` opens one dataset: an RLDSDataset (make_dataset) or a
+        memory.MemoryDataset reader (memory.make_memory_dataset). Either gives num_episodes,
+        dataset_hash, episode(i, chunk) -> trajectory.Episode, image_shape(wrist),
+        frames(stored images, size) -> "N S S 3" uint8 and close()."""
         pairs = _normalize_specs(specs)
         self.specs: List[DatasetSpec] = [s for s, _ in pairs]
         self.weights = [w for _, w in pairs]
@@ -85,8 +71,7 @@ class DataIterator:
         self.batch_size, self.chunk, self.seed = batch_size // host_count, int(chunk), int(seed)
         self.image_size, self.wrist = image_size, bool(wrist)
         self.host_index, self.host_count = int(host_index), int(host_count)
-        dirs = data_dir if isinstance(data_dir, dict) else {n: data_dir for n in self.names}
-        self.datasets = [RLDSDataset(s, dirs[s.name], split, wrist) for s in self.specs]
+        self.datasets = [open_dataset(s, self.wrist) for s in self.specs]
         self.hashes = [dataset_key(s, d.dataset_hash) for s, d in zip(self.specs, self.datasets)]
         if statistics is not None:
             self._check_statistics(statistics)
@@ -120,7 +105,6 @@ class DataIterator:
             raise ValueError(f"image_size=None keeps the stored sizes, but they differ: {stored}; "
                              f"give image_size")
         # Resizing only where the stored size is not the model's (a fixed size is known up front).
-        self._decode_as_is, self._decode_resize = _decoder(None), _decoder(image_size)
         self._needs_resize = [image_size is not None and shape != (image_size, image_size, 3)
                               for shape in stored]
         self._prefetch = int(prefetch)
@@ -167,8 +151,8 @@ class DataIterator:
         for k in sorted({k for k, _, _ in picks}):
             rows = [i for i, (kk, _, _) in enumerate(picks) if kk == k]
             blobs = [(picks[i][1].wrist_images if wrist else picks[i][1].images)[picks[i][2]] for i in rows]
-            fn = self._decode_resize if self._needs_resize[k + n * wrist] else self._decode_as_is
-            for i, im in zip(rows, fn(blobs)):
+            size = self.image_size if self._needs_resize[k + n * wrist] else None
+            for i, im in zip(rows, self.datasets[k].frames(blobs, size)):
                 out[i] = im
         return np.stack(out)
 
@@ -266,7 +250,16 @@ def make_dataset(
     statistics: if given, checked against the datasets (name, dims, data hash).
     num_epochs: None repeats forever; n stops when any dataset has been read n times.
     """
-    return DataIterator(specs_with_weights, data_dir, split, batch_size, chunk, seed, image_size,
+    names = [s.name for s, _ in _normalize_specs(specs_with_weights)]
+    dirs = data_dir if isinstance(data_dir, dict) else {n: data_dir for n in names}
+    missing = [n for n in names if n not in dirs]
+    if missing:
+        raise KeyError(f"data_dir has no folder for {missing}; it maps {sorted(dirs)}")
+
+    def open_dataset(spec: DatasetSpec, wrist: bool) -> RLDSDataset:
+        return RLDSDataset(spec, dirs[spec.name], split, wrist)
+
+    return DataIterator(specs_with_weights, open_dataset, split, batch_size, chunk, seed, image_size,
                         shuffle_buffer, host_index, host_count, resume_from, wrist, shuffle,
                         num_epochs, prefetch, statistics)
 

@@ -6,7 +6,8 @@ features.json, <name>-train.tfrecord-00000-of-00016 ...). Episodes are then read
 from the TFRecord shards (a small offset index built by reading record headers): the loader needs
 random access to shuffle whole episodes reproducibly and to resume a stream without re-reading it,
 and `tfds.data_source` only reads array_record files, not the TFRecords LIBERO is published in.
-Images stay encoded bytes here; decoding happens after frames are shuffled (loader.py).
+Images stay encoded bytes in an Episode; the loader decodes only the frames it draws, after the
+shuffle, through `RLDSDataset.frames` (TensorFlow's decode + resize).
 
 A missing folder, a feature spec without the keys a DatasetSpec needs, or shards that disagree with
 dataset_info.json raise with the path, what was found and the fix.
@@ -14,6 +15,7 @@ dataset_info.json raise with the path, what was found and the fix.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -97,6 +99,28 @@ def _open(path: str):
     if "://" in path:
         return _tf().io.gfile.GFile(path, "rb")
     return open(path, "rb")
+
+
+@functools.lru_cache(maxsize=None)
+def _decoder(size: Optional[int]):
+    """encoded images -> "N S S 3" uint8 (dlimp's resize_image: lanczos3, antialiased, rounded);
+    size None keeps the stored size. One tf.function per size, built once per process."""
+    tf = _tf()
+
+    def one(x):
+        im = tf.io.decode_image(x, channels=3, expand_animations=False)
+        if size is None:
+            return im
+        r = tf.image.resize(im, (size, size), method="lanczos3", antialias=True)
+        return tf.cast(tf.clip_by_value(tf.round(r), 0, 255), tf.uint8)
+
+    spec = tf.TensorSpec([size, size, 3] if size else [None, None, 3], tf.uint8)
+
+    @tf.function(input_signature=[tf.TensorSpec([None], tf.string)])
+    def decode(b):
+        return tf.map_fn(one, b, fn_output_signature=spec)
+
+    return lambda blobs: decode(tf.constant(blobs)).numpy()
 
 
 class RLDSDataset:
@@ -228,6 +252,10 @@ class RLDSDataset:
     def episode(self, episode_id: int, chunk: int) -> Episode:
         raw = self.parse(self.read_raw(episode_id))
         return standardize(self.spec, raw, chunk, episode_id, self.wrist)
+
+    def frames(self, blobs: Sequence[bytes], size: Optional[int]) -> np.ndarray:
+        """Encoded images of drawn frames -> "N S S 3" uint8, resized to `size` (None: as stored)."""
+        return _decoder(size)(list(blobs))
 
     def numeric(self, episode_id: int) -> dict:
         """Only the action / state arrays of an episode (for statistics)."""

@@ -10,7 +10,8 @@ from). Statistics are of the STANDARDIZED actions (after the gripper transform),
 q01/q99 are np.quantile (linear), std is the population std (ddof=0).
 
 `DatasetStatistics` itself is NumPy + JSON only, so deploy can load it without TensorFlow; computing
-statistics reads the dataset (TensorFlow, imported only inside those functions).
+statistics of an RLDS dataset reads it (TensorFlow, imported only inside those functions);
+`statistics_of` computes them the same way for any opened dataset (in-memory ones too).
 """
 
 from __future__ import annotations
@@ -198,12 +199,25 @@ def dataset_key(spec: DatasetSpec, data_hash: str) -> str:
 
 
 def compute_statistics(spec, data_dir: str, split: str = "train", progress: bool = True) -> DatasetStatistics:
-    """One pass over every episode (actions and state only; images are never decoded)."""
+    """One pass over every episode of an RLDS dataset (actions and state only; images are never
+    decoded)."""
     from evla_jax.data.rlds import RLDSDataset
+
+    ds = RLDSDataset(get_spec(spec), data_dir, split)
+    try:
+        return statistics_of(ds, progress)
+    finally:
+        ds.close()
+
+
+def statistics_of(ds, progress: bool = True) -> DatasetStatistics:
+    """Statistics of an opened dataset: anything with spec, num_episodes, dataset_hash and
+    numeric(i) -> {"steps/<action_key>": "T D", "steps/observation/<state_key>": "T S"} (an
+    rlds.RLDSDataset, a memory.MemoryDataset). The actions go through the same gripper transform
+    and the state through the same proprio slices as the loader's (trajectory.py)."""
     from evla_jax.data.trajectory import libero_gripper, proprio_from_state
 
-    spec = get_spec(spec)
-    ds = RLDSDataset(spec, data_dir, split)
+    spec = ds.spec
     ids = range(ds.num_episodes)
     if progress:
         from tqdm.auto import tqdm
@@ -218,9 +232,9 @@ def compute_statistics(spec, data_dir: str, split: str = "train", progress: bool
         actions.append(a)
         state = raw.get(f"steps/observation/{spec.state_key}") if spec.state_key else None
         proprios.append(proprio_from_state(state, a.shape[0], spec.proprio_slices))
-    ds.close()
     if not actions or sum(len(a) for a in actions) == 0:
-        raise ValueError(f"dataset {ds.path} has no steps; statistics need at least one")
+        where = getattr(ds, "path", spec.name)
+        raise ValueError(f"dataset {where} has no steps; statistics need at least one")
     a, p = np.concatenate(actions), np.concatenate(proprios)
     return DatasetStatistics(
         name=spec.name,

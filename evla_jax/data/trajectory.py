@@ -2,7 +2,7 @@
 
 These run once per episode, before frames are shuffled, as Octo and OpenVLA do: a chunk needs the
 episode's future actions, which a shuffled frame no longer has. Images are not touched here (they
-stay encoded bytes until a frame is drawn). No TensorFlow, no JAX.
+stay as stored, encoded bytes or raw arrays, until a frame is drawn). No TensorFlow, no JAX.
 """
 
 from __future__ import annotations
@@ -57,15 +57,16 @@ def chunk_actions(actions: np.ndarray, chunk: int):
 
 @dataclasses.dataclass
 class Episode:
-    """One standardized episode: per-step arrays plus the encoded image bytes of each step."""
+    """One standardized episode: per-step arrays plus each step's stored image (encoded bytes
+    from RLDS, a uint8 "S S 3" array from memory.MemoryDataset; the loader's frames() decodes)."""
 
     actions: np.ndarray  # "T D" float32, gripper-transformed, raw units
     chunks: np.ndarray  # "T K D" float32
     pad_mask: np.ndarray  # "T K" bool
     proprio: np.ndarray  # "T 8" float32
     instructions: List[bytes]  # T utf-8 strings
-    images: List[bytes]  # T encoded images
-    wrist_images: Optional[List[bytes]]
+    images: List  # T stored images (bytes or uint8 arrays)
+    wrist_images: Optional[List]
     episode_id: int
 
     def __len__(self) -> int:

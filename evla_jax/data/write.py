@@ -63,6 +63,74 @@ def libero_features(image_size: int, wrist: bool, joint_dim: int = 7, encoding: 
     )
 
 
+def check_episode(steps: dict, image_size: int, wrist: bool, joint_dim: int = 7, index: int = 0) -> dict:
+    """One episode's step arrays (the keys of the module docstring) -> the arrays as stored:
+    dtypes fixed, defaults filled (joint_state zeros and padding, reward 1 on the last step,
+    discount 1, is_first / is_last / is_terminal), every shape and value checked. The writer and
+    the in-memory dataset (memory.py) both store exactly this. `index` only labels errors."""
+    missing = [k for k in ("image", "state", "action", "language_instruction") if k not in steps]
+    has_wrist = steps.get("wrist_image") is not None
+    if wrist and not has_wrist:
+        missing.append("wrist_image")
+    if has_wrist and not wrist:
+        raise ValueError("wrist_image given but this writer was made with wrist=False: pass "
+                         "wrist=True to EpisodeWriter to keep it (or drop the key)")
+    if missing:
+        raise KeyError(f"episode lacks {missing}; got keys {sorted(steps)}")
+    action = np.asarray(steps["action"], dtype=np.float32)
+    t_len = action.shape[0] if action.ndim == 2 else -1
+    if action.ndim != 2 or action.shape[1] != 7 or t_len < 1:
+        raise ValueError(f"action must be 'T 7' float32 with T >= 1, got shape {action.shape}")
+
+    def arr(key, shape, dtype, default=None):
+        if key not in steps or steps[key] is None:
+            return default
+        x = np.asarray(steps[key])
+        if x.shape != shape:
+            raise ValueError(f"{key} has shape {x.shape}, expected {shape} (T={t_len})")
+        return x.astype(dtype)
+
+    s = int(image_size)
+    out = {
+        "image": arr("image", (t_len, s, s, 3), np.uint8),
+        "state": arr("state", (t_len, 8), np.float32),
+        "action": action,
+    }
+    for key in ("image", "wrist_image"):
+        if steps.get(key) is not None and np.asarray(steps[key]).dtype != np.uint8:
+            raise ValueError(f"{key} must be uint8 0..255, got {np.asarray(steps[key]).dtype}")
+    if wrist:
+        out["wrist_image"] = arr("wrist_image", (t_len, s, s, 3), np.uint8)
+    joints = steps.get("joint_state")
+    if joints is None:
+        joints = np.zeros((t_len, joint_dim), np.float32)
+    joints = np.asarray(joints, dtype=np.float32)
+    if joints.ndim != 2 or joints.shape[0] != t_len or joints.shape[1] > joint_dim:
+        raise ValueError(f"joint_state has shape {joints.shape}, expected (T={t_len}, <= {joint_dim})")
+    if joints.shape[1] < joint_dim:  # a 6-joint arm in LIBERO's 7-joint layout
+        joints = np.pad(joints, ((0, 0), (0, joint_dim - joints.shape[1])))
+    out["joint_state"] = joints
+    last = np.zeros((t_len,), bool)
+    last[-1] = True
+    first = np.arange(t_len) == 0
+    reward_default = last.astype(np.float32)
+    out["reward"] = arr("reward", (t_len,), np.float32, reward_default)
+    out["discount"] = arr("discount", (t_len,), np.float32, np.ones((t_len,), np.float32))
+    out["is_first"] = arr("is_first", (t_len,), bool, first)
+    out["is_last"] = arr("is_last", (t_len,), bool, last)
+    out["is_terminal"] = arr("is_terminal", (t_len,), bool, out["is_last"])
+    instr = steps["language_instruction"]
+    if isinstance(instr, bytes):
+        instr = instr.decode("utf-8")
+    if not isinstance(instr, str):
+        raise TypeError(f"language_instruction must be one str per episode, got {type(instr)}")
+    out["language_instruction"] = instr
+    for key in ("state", "action", "joint_state"):
+        if not np.all(np.isfinite(out[key])):
+            raise ValueError(f"{key} holds NaN or inf values (episode {index})")
+    return out
+
+
 class EpisodeWriter:
     """Streams episodes into data_dir/name/version; finalized atomically on close()/__exit__.
 
@@ -124,69 +192,7 @@ class EpisodeWriter:
     def _check(self, steps: dict) -> dict:
         if self._closed:
             raise RuntimeError(f"writer for {self.final_path} is closed; open a new EpisodeWriter")
-        missing = [k for k in ("image", "state", "action", "language_instruction") if k not in steps]
-        has_wrist = steps.get("wrist_image") is not None
-        if self.wrist and not has_wrist:
-            missing.append("wrist_image")
-        if has_wrist and not self.wrist:
-            raise ValueError("wrist_image given but this writer was made with wrist=False: pass "
-                             "wrist=True to EpisodeWriter to keep it (or drop the key)")
-        if missing:
-            raise KeyError(f"episode lacks {missing}; got keys {sorted(steps)}")
-        action = np.asarray(steps["action"], dtype=np.float32)
-        t_len = action.shape[0] if action.ndim == 2 else -1
-        if action.ndim != 2 or action.shape[1] != 7 or t_len < 1:
-            raise ValueError(f"action must be 'T 7' float32 with T >= 1, got shape {action.shape}")
-
-        def arr(key, shape, dtype, default=None):
-            if key not in steps or steps[key] is None:
-                return default
-            x = np.asarray(steps[key])
-            if x.shape != shape:
-                raise ValueError(f"{key} has shape {x.shape}, expected {shape} (T={t_len})")
-            return x.astype(dtype)
-
-        s = self.image_size
-        out = {
-            "image": arr("image", (t_len, s, s, 3), np.uint8),
-            "state": arr("state", (t_len, 8), np.float32),
-            "action": action,
-        }
-        for key in ("image", "wrist_image"):
-            if steps.get(key) is not None and np.asarray(steps[key]).dtype != np.uint8:
-                raise ValueError(f"{key} must be uint8 0..255, got {np.asarray(steps[key]).dtype}")
-        if self.wrist:
-            out["wrist_image"] = arr("wrist_image", (t_len, s, s, 3), np.uint8)
-        joints = steps.get("joint_state")
-        if joints is None:
-            joints = np.zeros((t_len, self.joint_dim), np.float32)
-        joints = np.asarray(joints, dtype=np.float32)
-        if joints.ndim != 2 or joints.shape[0] != t_len or joints.shape[1] > self.joint_dim:
-            raise ValueError(
-                f"joint_state has shape {joints.shape}, expected (T={t_len}, <= {self.joint_dim})"
-            )
-        if joints.shape[1] < self.joint_dim:  # a 6-joint arm in LIBERO's 7-joint layout
-            joints = np.pad(joints, ((0, 0), (0, self.joint_dim - joints.shape[1])))
-        out["joint_state"] = joints
-        last = np.zeros((t_len,), bool)
-        last[-1] = True
-        first = np.arange(t_len) == 0
-        reward_default = last.astype(np.float32)
-        out["reward"] = arr("reward", (t_len,), np.float32, reward_default)
-        out["discount"] = arr("discount", (t_len,), np.float32, np.ones((t_len,), np.float32))
-        out["is_first"] = arr("is_first", (t_len,), bool, first)
-        out["is_last"] = arr("is_last", (t_len,), bool, last)
-        out["is_terminal"] = arr("is_terminal", (t_len,), bool, out["is_last"])
-        instr = steps["language_instruction"]
-        if isinstance(instr, bytes):
-            instr = instr.decode("utf-8")
-        if not isinstance(instr, str):
-            raise TypeError(f"language_instruction must be one str per episode, got {type(instr)}")
-        out["language_instruction"] = instr
-        for key in ("state", "action", "joint_state"):
-            if not np.all(np.isfinite(out[key])):
-                raise ValueError(f"{key} holds NaN or inf values (episode {self.num_episodes})")
-        return out
+        return check_episode(steps, self.image_size, self.wrist, self.joint_dim, self.num_episodes)
 
     def add_episode(self, steps: dict, file_path: Optional[str] = None) -> None:
         """Append one episode (arrays over its T steps); see the module docstring for the keys."""

@@ -123,7 +123,9 @@ def run_batch_cpu(policy, groups: Sequence[control.Group], task: sim_tasks.Task,
         params = policy.batch_params(task, keys, "cpu")
         obs = env.reset(keys)
         step = _cpu_step(policy, groups, absolute)
-        cs = control.init_control(groups, policy.chunk_len, policy.action_dim)
+        # Committed to the device, as the step's outputs are: restored weights are committed, and
+        # a first call with an uncommitted state would compile the whole step a second time.
+        cs = jax.device_put(control.init_control(groups, policy.chunk_len, policy.action_dim), jax.devices()[0])
         done = np.zeros(n, bool)
         logs, frames = [], []
         for t in range(task.max_steps):

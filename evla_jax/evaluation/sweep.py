@@ -6,7 +6,8 @@ seed) the episodes of ALL cells are laid side by side in one batch of envs (one 
 ensembler; adahorizon's thresholds are per-env state rows), in rounds of at most `num_envs` envs;
 the last round is padded to the same layout (extra episodes run and are dropped), so the program
 compiles once per task. Episode ids, hence layouts, are shared by every cell (paired comparison).
-The progress bar counts sweep cells x tasks x seeds.
+The progress bar counts sweep cells x tasks x seeds. `run_rounds` repeats a sweep in rounds (a
+new seed each, every task) while a time budget allows, for calls that must end on time.
 
 Outputs (`SweepResult`): one record per episode, per-cell horizon histograms (executed horizons
 of every query, 1..K), MAD traces of sample episodes (per query: time, mean MAD over the chunk),
@@ -177,3 +178,54 @@ def run_sweep(policy, suites: Sequence[str], cells: Sequence[Cell], episodes_per
             "episodes_per_task": episodes_per_task, "num_envs": num_envs, "seeds": [int(s) for s in seeds],
             "max_steps": max_steps, "render_size": size if render else None, "chunk_len": K}
     return SweepResult(records, horizons, traces, vids, meta)
+
+
+def run_rounds(policy, suite: str, cells: Sequence[Cell], per_cell: int, *, max_rounds: int = 1,
+               budget_s: float | None = None, seed: int = 7, backend: str = "auto", max_steps: int | None = None,
+               tasks: Sequence[str] | None = None, mad_traces: int = 2, log=None) -> SweepResult:
+    """A sweep that fits a time budget: rounds of `per_cell` episodes per (cell, task), round r on
+    seed `seed + r`, one task at a time, every cell side by side in one batch of
+    len(cells) * per_cell envs (the same compiled layout for every task and round).
+
+    With `budget_s`, round r > 0 starts only while the last round's time still fits, so finished
+    rounds cover every task equally; the first round always runs, stopping between tasks once the
+    budget is spent. meta gains rounds, complete_rounds, tasks_done, round_s and episodes per
+    (cell, task). Episode layouts are those of run_sweep with seeds [seed + r] (paired cells)."""
+    import time
+
+    sim_suite = rollout.resolve_suite(suite)
+    names = [t.name for t in sim_tasks.suite(sim_suite) if not tasks or t.name in tasks]
+    if not names:
+        raise ValueError(f"no task of suite {suite!r} matches {list(tasks or [])}")
+    if per_cell < 1 or max_rounds < 1:
+        raise ValueError(f"per_cell={per_cell}, max_rounds={max_rounds}: both must be >= 1")
+    t0 = time.monotonic()
+    records, traces, round_s, meta, horizons = [], [], [], None, None
+    done_tasks: list[str] = []
+    for r in range(max_rounds):
+        if r and budget_s is not None and time.monotonic() - t0 + round_s[-1] > budget_s:
+            break
+        t_round = time.monotonic()
+        for i, name in enumerate(names):
+            if budget_s is not None and r == 0 and i and time.monotonic() - t0 > budget_s:
+                break
+            t_task = time.monotonic()
+            res = run_sweep(policy, [suite], cells, episodes_per_task=per_cell, num_envs=per_cell * len(cells),
+                            seeds=[seed + r], backend=backend, max_steps=max_steps, videos=0,
+                            mad_traces=mad_traces if (r, i) == (0, 0) else 0, progress=False, tasks=[name])
+            records += res.records
+            traces += res.mad_traces
+            meta = meta or res.meta
+            horizons = res.horizons if horizons is None else {k: horizons[k] + v for k, v in res.horizons.items()}
+            if r == 0:
+                done_tasks.append(name)
+            if log:
+                ok = {c.label: sum(x["success"] for x in res.records if x["cell"] == c.label) for c in cells}
+                log(f"sweep round {r} {name}: {time.monotonic() - t_task:.1f}s, successes of {per_cell}: {ok}")
+        round_s.append(time.monotonic() - t_round)
+    complete = len(round_s) if len(done_tasks) == len(names) else 0
+    meta = dict(meta, seeds=[seed + r for r in range(len(round_s))], rounds=len(round_s), complete_rounds=complete,
+                tasks_done=done_tasks, round_s=[round(x, 1) for x in round_s], per_cell_round=per_cell,
+                episodes_per_task=per_cell * len(round_s), num_envs=per_cell * len(cells),
+                seconds=round(time.monotonic() - t0, 1))
+    return SweepResult(records, horizons, traces, [], meta)

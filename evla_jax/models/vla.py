@@ -56,8 +56,9 @@ def _concrete(x) -> bool:
 
 
 class VLA(nnx.Module):
-    def __init__(self, cfg, rng: jax.Array):
-        init = ParamInit(rng)
+    def __init__(self, cfg, rng):
+        # rng: a key, or a ParamInit (the trainer's per-leaf sharded init records the draws).
+        init = rng if isinstance(rng, ParamInit) else ParamInit(rng)
         self.cfg = cfg
         self.vision_backbone = FusedVisionBackbone(cfg, init=init)
         self.projector = FusedMLPProjector(cfg, init=init)

@@ -1,4 +1,5 @@
-"""Collect scripted-expert demonstrations into an RLDS dataset (LIBERO's layout), on MuJoCo C.
+"""Collect scripted-expert demonstrations into an RLDS dataset (LIBERO's layout), on MuJoCo C;
+`collect(...)` hands them to any sink with add_episode (data.memory.MemoryDataset keeps them in RAM).
 
   python -m evla_jax.sim.collect --suite=real --episodes=100 --out=DIR [--image_size=224]
       [--tasks=pick_block_away,open_drawer] [--num_envs=16] [--wrist] [--action_mode=delta]
@@ -76,6 +77,110 @@ def run_batch(env: cpu_env.CpuEnv, key, action_mode: str = "delta", record: bool
     return succ, episodes
 
 
+def precompile(tasks, num_envs: int, workers: int | None = None) -> float:
+    """Compile every task's jitted env and expert programs for batches of `num_envs`, in parallel
+    threads (XLA compiles outside the GIL). They are per task (a Task is static under jit), so a
+    12-task suite otherwise compiles 12 x 4 small programs one after the other. The renderer is
+    not among them (one program for every task). Returns the seconds it took."""
+    import concurrent.futures as cf
+
+    def one(task):
+        env = cpu_env.CpuEnv(task, num_envs, render=False, nthread=1)
+        try:
+            keys = jax.random.split(jax.random.key(0), num_envs)
+            env.reset(keys)
+            env.expert_init(keys)
+            env.step(env.expert_action())
+        finally:
+            env.close()
+
+    t0 = time.monotonic()
+    tasks = tuple(tasks)
+    with cf.ThreadPoolExecutor(max_workers=max(1, min(len(tasks), workers or os.cpu_count() or 1))) as ex:
+        list(ex.map(one, tasks))
+    return time.monotonic() - t0
+
+
+def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bool = False,
+            num_envs: int = 16, action_mode: str = "delta", seed: int = 0, order: str = "task",
+            budget_s: float | None = None, nthread: int | None = None, progress: bool = True,
+            parallel_compile: bool = False, log=None) -> dict:
+    """Run the scripted expert for `episodes` episodes of each task, in batches of num_envs, and
+    hand every successful episode to `sink.add_episode(steps)` (an EpisodeWriter, a
+    data.memory.MemoryDataset; None: a dry run, nothing rendered).
+
+    Batch b of task i (its index in `tasks`) runs on the key fold_in(fold_in(key(seed), i), b),
+    whatever the order, so the same arguments give the same episodes.
+    order: "task" (every batch of a task, then the next task) or "round" (one batch of every task
+    per round). budget_s (order "round" only): a new round starts only while the last round's
+    time still fits in the budget, so every task keeps the same number of episodes.
+    parallel_compile: compile every task's programs first, in parallel (`precompile`).
+    Returns {"tasks": {name: {"success", "episodes", "rate"}}, "rounds" (batches every task had),
+    "seconds", "compile_s" (of precompile), "steps" (of the episodes given to the sink)}.
+    """
+    if episodes < 1 or num_envs < 1:
+        raise ValueError(f"episodes={episodes}, num_envs={num_envs}: both must be >= 1")
+    if order not in ("task", "round"):
+        raise ValueError(f"order={order!r}: use 'task' or 'round'")
+    if budget_s is not None and order != "round":
+        raise ValueError("budget_s needs order='round' (a budget cut mid-task would unbalance the tasks)")
+    tasks = tuple(tasks)
+    n = min(num_envs, episodes)
+    batches = -(-episodes // n)
+    plan = ([(ti, b) for ti in range(len(tasks)) for b in range(batches)] if order == "task"
+            else [(ti, b) for b in range(batches) for ti in range(len(tasks))])
+    from tqdm import tqdm
+
+    t0 = time.monotonic()  # the budget counts the compiles too
+    compile_s = precompile(tasks, n) if parallel_compile and len(tasks) > 1 else 0.0
+    if log and compile_s:
+        log(f"collect: compiled the programs of {len(tasks)} tasks in parallel in {compile_s:.1f}s")
+    bar = tqdm(total=episodes * len(tasks), unit="ep", file=sys.stderr, disable=not progress)
+    ok, tried, steps = [0] * len(tasks), [0] * len(tasks), 0
+    envs: dict = {}
+    round_t0 = time.monotonic()
+    last_round = 0.0
+    rounds = 0
+    try:
+        for ti, b in plan:
+            if order == "round" and ti == 0:
+                if b > 0:
+                    last_round = time.monotonic() - round_t0
+                    if log:
+                        log(f"collect: round {b} done in {last_round:.1f}s, {sum(ok)} episodes so far")
+                    if budget_s is not None and time.monotonic() - t0 + last_round > budget_s:
+                        break
+                round_t0 = time.monotonic()
+            task = tasks[ti]
+            if ti not in envs:
+                envs[ti] = cpu_env.CpuEnv(task, n, image_size=image_size, wrist=wrist, render=sink is not None,
+                                          absolute=False, nthread=nthread)
+            key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), ti), b)
+            succ, eps = run_batch(envs[ti], key, action_mode, record=sink is not None)
+            take = min(n, episodes - tried[ti])
+            ok[ti] += int(succ[:take].sum())
+            tried[ti] += take
+            if sink is not None:
+                for i in range(take):
+                    if succ[i]:
+                        sink.add_episode(eps[i])
+                        steps += len(eps[i]["action"])
+            if order == "task" and b == batches - 1:
+                envs.pop(ti).close()
+            rounds = b + 1 if ti == len(tasks) - 1 else rounds  # batches every task has had
+            bar.update(take)
+            bar.set_postfix(task=task.name, success=f"{ok[ti]}/{tried[ti]}")
+    finally:
+        for env in envs.values():
+            env.close()
+        bar.close()
+    report = {"tasks": {t.name: {"success": ok[i], "episodes": tried[i], "rate": ok[i] / max(tried[i], 1)}
+                        for i, t in enumerate(tasks) if tried[i]},
+              "rounds": rounds, "seconds": round(time.monotonic() - t0, 1), "compile_s": round(compile_s, 1),
+              "steps": steps}
+    return report
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="real", choices=sim_tasks.SUITES)
@@ -99,44 +204,22 @@ def main(argv=None):
     if args.tasks:
         names = args.tasks.split(",")
         tasks = tuple(sim_tasks.get_task(f"{args.suite}/{n}") for n in names)
-    from tqdm import tqdm
-
     writer = None
     if not args.dry_run:
         from evla_jax.data.write import EpisodeWriter
         writer = EpisodeWriter(args.out, args.name or f"evla_sim_{args.suite}", args.image_size, wrist=args.wrist)
-    report = {"suite": args.suite, "episodes_per_task": args.episodes, "seed": args.seed, "tasks": {}}
-    t0 = time.time()
+    report = {"suite": args.suite, "episodes_per_task": args.episodes, "seed": args.seed}
     try:
-        bar = tqdm(total=args.episodes * len(tasks), unit="ep", file=sys.stderr)
-        for ti, task in enumerate(tasks):
-            n = min(args.num_envs, args.episodes)
-            env = cpu_env.CpuEnv(task, n, image_size=args.image_size, wrist=args.wrist, render=not args.dry_run)
-            ok = tried = 0
-            b = 0
-            while tried < args.episodes:
-                key = jax.random.fold_in(jax.random.fold_in(jax.random.key(args.seed), ti), b)
-                succ, eps = run_batch(env, key, args.action_mode, record=writer is not None)
-                take = min(n, args.episodes - tried)
-                ok += int(succ[:take].sum())
-                tried += take
-                if writer is not None:
-                    for i in range(take):
-                        if succ[i]:
-                            writer.add_episode(eps[i])
-                b += 1
-                bar.update(take)
-                bar.set_postfix(task=task.name, success=f"{ok}/{tried}")
-            env.close()
-            report["tasks"][task.name] = {"success": ok, "episodes": tried, "rate": ok / tried}
-        bar.close()
+        done = collect(tasks, args.episodes, writer, image_size=args.image_size, wrist=args.wrist,
+                       num_envs=args.num_envs, action_mode=args.action_mode, seed=args.seed)
     except BaseException:
         if writer is not None:
             writer.abort()
         raise
+    report["tasks"] = done["tasks"]
     if writer is not None:
         report["dataset"] = writer.close()
-    report["seconds"] = round(time.time() - t0, 1)
+    report["seconds"] = done["seconds"]
     for name, r in report["tasks"].items():
         print(f"{name:28s} {r['success']:4d}/{r['episodes']:<4d} {100 * r['rate']:6.1f}%")
     if args.report:

@@ -2,7 +2,8 @@
 
 Everything device-specific is decided here from the config and the visible devices; the model,
 loss and data code know nothing of devices. A 7B model is never materialised unsharded: its shapes
-come from `nnx.eval_shape` and a jitted init writes the shards straight into place.
+come from `nnx.eval_shape`, and param_init.py writes each parameter's shards straight into place
+with one small cached program per distinct draw (a single jitted init takes minutes to compile at 7B).
 """
 
 from __future__ import annotations
@@ -16,8 +17,8 @@ from typing import Any, Callable, Iterator
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
 
+from evla_jax.training import param_init
 from evla_jax.training import sharding as shd
 from evla_jax.training.checkpoints import Checkpointer, StopSignal, abstract_with_shardings
 from evla_jax.training.loss import LossConfig
@@ -62,18 +63,23 @@ def build(config, mesh=None, preprocess: Callable | None = None, init_params: Ca
     rng = jax.random.PRNGKey(config.seed)
     init_rng, state_rng = jax.random.split(rng)
 
-    def init():
-        model = mcfg.create(init_rng)
-        graphdef, trainable, frozen = nnx.split(model, filt, ...)
-        return TrainState(step=jnp.zeros((), jnp.int32), trainable=trainable, frozen=frozen,
-                          opt_state=tx.init(trainable), rng=state_rng)
-
-    abstract_model = nnx.eval_shape(lambda: mcfg.create(init_rng))
-    graphdef, _, _ = nnx.split(abstract_model, filt, ...)
-    abstract_state = jax.eval_shape(init)
+    # Per-leaf sharded init (param_init.py): the same values as a jitted `mcfg.create`, without
+    # compiling one program of ~1,100 random kernels at 7B (minutes on a GPU).
+    graphdef, abs_trainable, abs_frozen, draws = param_init.abstract_split(mcfg, init_rng, filt)
+    abstract_state = TrainState(
+        step=jax.ShapeDtypeStruct((), jnp.int32), trainable=abs_trainable, frozen=abs_frozen,
+        opt_state=jax.eval_shape(tx.init, abs_trainable),
+        rng=jax.ShapeDtypeStruct(state_rng.shape, state_rng.dtype))
     state_shardings = shd.shardings(abstract_state, mesh,
                                     min_size=int(config.train.get("fsdp_min_size", shd.MIN_FSDP_SIZE)))
-    state = jax.jit(init, out_shardings=state_shardings)()
+    trainable, frozen = param_init.materialize(
+        mcfg, init_rng, filt, (abs_trainable, abs_frozen), draws,
+        (state_shardings.trainable, state_shardings.frozen))
+    s = state_shardings
+    step0, opt_state, rng0 = jax.jit(
+        lambda tr: (jnp.zeros((), jnp.int32), tx.init(tr), state_rng),
+        out_shardings=(s.step, s.opt_state, s.rng))(trainable)
+    state = TrainState(step=step0, trainable=trainable, frozen=frozen, opt_state=opt_state, rng=rng0)
     if init_params is not None:
         # On the concrete, sharded state: imported weights land on the shardings already there
         # (never baked into the program). AdamW's moments do not depend on the values.

@@ -94,7 +94,7 @@ def test_augment_is_deterministic_per_key(images):
 
 
 def test_jax_resize_matches_the_loaders_tf_resize(tf):
-    from evla_jax.data.loader import _decoder
+    from evla_jax.data.rlds import _decoder
 
     rng = np.random.default_rng(1)
     yy, xx = np.mgrid[0:40, 0:40]
