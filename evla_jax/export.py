@@ -99,9 +99,16 @@ def _flatten_params(params) -> tuple[list[str], list, Any]:
     return names, [leaf for _, leaf in flat], treedef
 
 
+SERVING_LAYOUTS = ("fused", "as_trained")
+
+
 def build_policy_fns(graphdef, params, model_config, entry: dict, ensembler, input_image_size: int,
-                     center_crop_scale: float):
-    """(step, init, names, leaves): the two functions that get exported, and the weights."""
+                     center_crop_scale: float, serving_layout: str = "fused"):
+    """(step, init, names, leaves): the two functions that get exported, and the weights.
+
+    serving_layout "fused": LoRA merged, decoder layers unrolled, q|k|v and gate|up fused
+    (models/inference.py; the same function, 1.7x faster at 7B on an H100, benchmarks/RESULTS.md);
+    "as_trained": the training layout unchanged."""
     from flax import nnx
 
     from evla_jax.actions.ensemblers import ChunkPrediction
@@ -110,10 +117,16 @@ def build_policy_fns(graphdef, params, model_config, entry: dict, ensembler, inp
     from evla_jax.models import vla
     from evla_jax.types import Observation
 
+    if serving_layout not in SERVING_LAYOUTS:
+        raise ValueError(f"serving_layout={serving_layout!r}; use one of {SERVING_LAYOUTS}")
     if isinstance(params, (tuple, list)):  # (trainable, frozen) of a 3-way split: re-split 2-way
         graphdef, params = nnx.split(nnx.merge(graphdef, *params))
-    names, leaves, treedef = _flatten_params(params)
     cfg = model_config
+    if serving_layout == "fused" and not (cfg.fused_projections or cfg.weight_quant):
+        from evla_jax.models.inference import prepare_inference
+
+        _, graphdef, params = prepare_inference(cfg, params, unroll=True, fuse=True)
+    names, leaves, treedef = _flatten_params(params)
     a_q01, a_q99, a_mask = _stat_arrays(entry, "action", cfg.action_dim, default_mask(cfg.action_dim))
     if cfg.use_proprio:
         if "proprio" not in entry:
@@ -197,7 +210,8 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
                   out_dir: str, *, ensembler: str = "adahorizon", ensembler_config: Optional[dict] = None,
                   dataset: Optional[str] = None, action_mode: Optional[str] = None,
                   input_image_size: Optional[int] = None, center_crop_scale: float = 0.9,
-                  platforms=PLATFORMS, overwrite: bool = False, source: Optional[dict] = None) -> str:
+                  platforms=PLATFORMS, overwrite: bool = False, source: Optional[dict] = None,
+                  serving_layout: str = "fused") -> str:
     """Write the portable policy folder `out_dir`; returns its path.
 
     params: the model's nnx.State (or (trainable, frozen) of a 3-way split with `graphdef`).
@@ -206,6 +220,8 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
     input_image_size: the side of the square frames the artifact takes (default: the model's
     image size); frames are resized to the model's size as the data loader does, then
     center-cropped to `center_crop_scale` of the area (1.0: no crop), as evaluation does.
+    serving_layout: "fused" (default: LoRA merged, layers unrolled, projections fused; the same
+    function, faster) or "as_trained" (see build_policy_fns).
     """
     from jax import export as jexport
     from safetensors.numpy import save_file
@@ -233,7 +249,7 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
                         **ens_cfg)
     S = int(input_image_size or model_config.image_size)
     step, init, names, leaves = build_policy_fns(graphdef, params, model_config, entry, ens, S,
-                                                 center_crop_scale)
+                                                 center_crop_scale, serving_layout)
 
     (b,) = jexport.symbolic_shape("b")
     p_spec = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
@@ -273,7 +289,8 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
                       "chunk_len": cfg.chunk_len, "action_dim": cfg.action_dim,
                       "vocab_size": cfg.vocab_size, "use_proprio": cfg.use_proprio,
                       "proprio_dim": cfg.proprio_dim, "use_wrist": cfg.use_wrist,
-                      "dtype": cfg.dtype, "param_dtype": cfg.param_dtype},
+                      "dtype": cfg.dtype, "param_dtype": cfg.param_dtype,
+                      "serving_layout": serving_layout},
             "policy": {"dataset": dataset, "action_mode": action_mode, "gripper": "1 = open, 0 = closed",
                        "input_image_size": S, "center_crop_scale": float(center_crop_scale),
                        "ensembler": ensembler, "ensembler_config": ens_cfg},
@@ -362,6 +379,8 @@ def main(argv=None) -> int:
     p.add_argument("--tokenizer", default=None, help="tokenizer.model (default: the run's config)")
     p.add_argument("--platforms", default=",".join(PLATFORMS))
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--serving-layout", choices=SERVING_LAYOUTS, default="fused",
+                   help="fused: LoRA merged, layers unrolled, projections fused (default); as_trained")
     a = p.parse_args(argv)
     mcfg, graphdef, params, meta = restore_checkpoint(a.checkpoint, a.step)
     cfg = meta["config"]
@@ -373,7 +392,7 @@ def main(argv=None) -> int:
                         ensembler=a.ensembler, ensembler_config=json.loads(a.ensembler_config),
                         dataset=a.dataset, action_mode=a.action_mode, input_image_size=a.input_size,
                         center_crop_scale=crop, platforms=tuple(a.platforms.split(",")),
-                        overwrite=a.overwrite,
+                        overwrite=a.overwrite, serving_layout=a.serving_layout,
                         source={"checkpoint": meta["directory"], "step": meta["step"]})
     print(f"exported step {meta['step']} of {meta['directory']} to {out}")
     return 0

@@ -157,7 +157,14 @@ def test_manifest_describes_a_portable_artifact(exported, model):
     assert set(m["files"]) == {"policy_step.jaxexport", "policy_init.jaxexport", "params.safetensors",
                                "dataset_statistics.json"}
     cfg, _, state = model
-    assert m["params"]["count"] == sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(state))
+    # the default serving layout merges LoRA (the fused kernels hold exactly the base weights)
+    from evla_jax.models.inference import prepare_inference
+
+    assert m["model"]["serving_layout"] == "fused"
+    serving = prepare_inference(cfg, state)[2]
+    assert m["params"]["count"] == sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(serving))
+    assert not any("lora" in n for n in m["params"]["names"])
+    assert any("qkv_proj" in n for n in m["params"]["names"])
     blob = open(os.path.join(exported, "policy_step.jaxexport"), "rb").read()
     assert len(blob) < 2_000_000  # the weights travel in params.safetensors, not in the artifact
 
@@ -188,6 +195,8 @@ def test_export_refuses_bad_requests_and_writes_atomically(model, exported, tmp_
         E.export_policy(graphdef, state, cfg, two, None, str(tmp_path / "x"))
     with pytest.raises(ValueError, match="action_mode"):
         E.export_policy(graphdef, state, cfg, {"mystery": _stats()[DATASET]}, None, str(tmp_path / "x"))
+    with pytest.raises(ValueError, match="serving_layout"):
+        E.export_policy(graphdef, state, cfg, _stats(), None, str(tmp_path / "x"), serving_layout="int4")
     monkeypatch.setattr(E, "_sha256", lambda p: (_ for _ in ()).throw(OSError("disk full")))
     target = tmp_path / "atomic"
     with pytest.raises(OSError, match="disk full"):
