@@ -153,12 +153,14 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
                desc=config.name)
     t0, n0 = time.perf_counter(), start
     metrics = None
+    micro = start  # counted on the host: reading state.step would wait for every step to finish,
+    # so the next batch could not be prepared while the device runs the current one
     with StopSignal() as stop:
-        while int(state.step) < total_micro:
+        while micro < total_micro:
             obs, targets = next(source)
             obs, targets = shd.shard_batch((obs, targets), mesh)
             state, metrics = built.step_fn(state, obs, targets)
-            micro = int(state.step)
+            micro += 1
             if micro % max(config.train.log_every, 1) == 0 or micro == total_micro:
                 m = jax.device_get(metrics)
                 dt = time.perf_counter() - t0
@@ -178,4 +180,6 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
                 break
     bar.close()
     ckpt.close()
+    if int(state.step) != micro:  # the step function advances state.step by exactly one
+        raise RuntimeError(f"host step counter {micro} != state.step {int(state.step)}")
     return {"history": history, "state": state, "built": built}
