@@ -7,7 +7,7 @@ source benchmarks/gpu_setup.sh  # not in a pipe: its exports must reach this she
 OUT=${OUT:-/tmp/train_out}
 mkdir -p "$OUT"
 T=benchmarks/train_step.py
-BUDGET=${BUDGET:-575}
+BUDGET=${BUDGET:-530}
 # JAX runs alone on the card (the PyTorch stage is a later process, JAX on the CPU there).
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.92
 FILTER='FutureWarning|DeprecationWarning|warnings.warn|^\s*$'
@@ -29,19 +29,6 @@ stage() {  # stage NAME CAP_SECONDS ARGS...: run one row unless the budget is sp
 stage jax_small 90 --impl=jax --size=small --batch=8 --steps=20 --warmup=3
 stage jax_7b 250 --impl=jax --size=7b --batch=8 --steps=10 --warmup=2
 stage torch_7b 130 --impl=torch --size=7b --batch=8 --steps=10 --warmup=2
-# issue 10 follow-up in the same call: the 7B policy latency without XLA command buffers (the
-# first call's profile showed ~3 ms of host time per call spent before the GPU starts) and with
-# cuDNN attention / fp8 GEMMs, against the default `fused` layout in the same process.
-left=$((BUDGET - SECONDS - 25)); lim=$((left < 170 ? left : 170))
-if [ "$lim" -ge 60 ]; then
-  echo "== latency (limit ${lim}s, t=${SECONDS}s)"
-  timeout -k 5 "$lim" python benchmarks/policy_latency.py --size=7b --batches=1 --iters=50 \
-    --variants=fused-nocb,fused,fp8-cudnn-nocb,fused-cudnn-nocb --time-budget=$((lim - 45)) \
-    --out="$OUT/latency_nocb.json" > "$OUT/latency_nocb.log" 2>&1; echo "latency rc=$?"
-  grep -Ev "$FILTER" "$OUT/latency_nocb.log" | grep -v "^{" | tail -8
-else
-  echo "== latency: skipped (${left}s left)"
-fi
 stage torch_small 60 --impl=torch --size=small --batch=8 --steps=20 --warmup=3
 echo "== total ${SECONDS}s"
 python $T --table "$OUT"/train_*.json --out="$OUT/summary_train_step.json" 2>&1 | grep -Ev "$FILTER"

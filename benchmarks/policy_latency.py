@@ -17,8 +17,9 @@ Variants (models/inference.py builds each from the same trained-layout weights):
   fp8[-cudnn]     fused + fp8 (e4m3) weights and activations in every decoder GEMM
   int8[-cudnn]    fused + int8 weight-only decoder GEMMs
 The jitted function takes the weights as a flat list of arrays (no pytree walk of the nnx.State per
-call); it is compiled once per (variant, batch) with `.lower().compile()`, whose cost analysis
-(FLOPs, bytes) is recorded. Timing: warm-up, then median / p90 over >= --iters synchronous calls
+call); it is compiled once per (variant, batch) with `.lower().compile()`, and the kernels XLA
+chose are counted in its HLO (XLA's cost analysis is not recorded: on the GPU it leaves out the
+cuBLAS GEMMs, most of the work). Timing: warm-up, then median / p90 over >= --iters synchronous calls
 (block_until_ready), inputs rotated among 3 random observation sets; `dispatch_ms` is the time
 until the call returns (host work). --profile traces the first variant at batch 1 and writes the
 kernel summary (profile_summary.py). --parity-out saves every variant's outputs on one observation
@@ -205,15 +206,12 @@ def bench_jax(a, batches, more_batches, variants, log):
                     hlo = {k: text.count(m) for k, m in HLO_MARKERS.items()}
                 except Exception:  # as_text is best effort
                     hlo = {}
-                cost = compiled.cost_analysis()
-                cost = (cost[0] if isinstance(cost, (list, tuple)) else cost) or {}
                 args = [(leaves, o, ada) for o in obs_sets[b]]
                 med, p90, disp, n = time_calls(compiled, args, a.iters, a.warmup)
                 row = dict(impl=f"jax:{name}", layout=describe(cfg), batch=b, median_ms=med * 1e3,
                            p90_ms=p90 * 1e3, dispatch_ms=disp * 1e3, runs=n, chunks_per_s=b / med,
                            actions_per_s=b * cfg.chunk_len / med, compile_s=compile_s, prepare_s=prep_s,
-                           weights_gib=weight_gib, peak_gib=_peak_gib(), flops=float(cost.get("flops", 0.0)),
-                           bytes_accessed=float(cost.get("bytes accessed", 0.0)), hlo=hlo)
+                           weights_gib=weight_gib, peak_gib=_peak_gib(), hlo=hlo)
                 rows.append(row)
                 log(row)
                 if b == batches[0] and name not in parity:

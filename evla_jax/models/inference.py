@@ -20,8 +20,6 @@ This file changes layouts only; what the layers compute is in llama.py / quant.p
 
 from __future__ import annotations
 
-import re
-
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -111,4 +109,4 @@ def describe(cfg) -> str:
     if cfg.weight_quant:
         parts.append(cfg.weight_quant)
     parts.append(cfg.attention_impl or "auto-attn")
-    return re.sub(r"\s+", "", "+".join(parts))
+    return "+".join(parts)
