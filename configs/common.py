@@ -51,7 +51,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.save_every = 1000
     c.train.keep = 3
     c.train.async_save = True
-    c.train.eval_every = 0  # 0: no periodic simulator evaluation
+    c.train.eval_every = 0  # optimizer steps between closed-loop checks on validation seeds (0: none)
+    c.train.eval_episodes = 2  # episodes per task of each closed-loop check
+    c.train.val_every = 0  # optimizer steps between held-out open-loop checks (0: steps // 10)
     c.train.mesh_data = -1
     c.train.mesh_fsdp = 1
     c.train.fsdp_min_size = 2**18  # parameters smaller than this stay replicated
@@ -63,4 +65,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.eval.episodes_per_task = 10
     c.eval.num_envs = 32
     c.eval.ensembler = "adahorizon"
+    # Final evaluation seed; None: config.seed + 200_000 (training.pipeline.eval_seed), a stream
+    # disjoint from the training data (config.seed) and from validation (config.seed + 100_000).
+    c.eval.seed = ml_collections.FieldReference(None, field_type=int)
     return c

@@ -71,6 +71,18 @@ def _inference_images(images, *, size, scale):
     return aug.center_crop(aug.resize_like_loader(images, size), scale)
 
 
+@functools.partial(jax.jit, static_argnames=("size", "scale", "vocab", "use_wrist", "use_proprio"))
+def _eval_device(images, wrist, actions, proprio, ds_idx, st, *, size, scale, vocab, use_wrist, use_proprio):
+    out = {"image": aug.center_crop(aug.resize_like_loader(images, size), scale)}
+    out["wrist_image"] = aug.center_crop(aug.resize_like_loader(wrist, size), scale) if use_wrist else None
+    q01, q99, mask = st["a_q01"][ds_idx][:, None], st["a_q99"][ds_idx][:, None], st["a_mask"][ds_idx][:, None]
+    a = normalize(actions, q01, q99, mask)
+    out["actions"], out["action_ids"] = a, bins.encode(a, vocab)
+    out["proprio"] = (normalize(proprio, st["p_q01"][ds_idx], st["p_q99"][ds_idx], st["p_mask"][ds_idx])
+                      if use_proprio else None)
+    return out
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class PolicyTransform:
     """image_size S, chunk K, action_dim D, vocab_size (the base vocabulary whose last 256 ids are
@@ -177,6 +189,24 @@ class PolicyTransform:
             batch["image"], batch.get("wrist_image") if self.use_wrist else None, actions,
             batch["proprio"] if self.use_proprio else None, jnp.asarray(ds_idx), rng, self._st,
             size=self.image_size, cfg=self.augment, vocab=self.vocab_size,
+            use_wrist=self.use_wrist, use_proprio=self.use_proprio)
+        tokens, mask, start = self.tokenize(batch["instruction"])
+        obs = Observation(image=out["image"], tokens=tokens, token_mask=mask, action_start=start,
+                          wrist_image=out["wrist_image"], proprio=out["proprio"])
+        targets = {"actions": out["actions"], "action_ids": out["action_ids"],
+                   "pad_mask": jnp.asarray(batch["pad_mask"], dtype=bool)}
+        return obs, targets
+
+    def eval_batch(self, batch: dict) -> Tuple[Observation, dict]:
+        """A loader batch as a restored policy sees it: the inference image path (resize + the eval
+        centre crop, no augmentation) with train_batch's targets. Held-out validation uses it."""
+        actions = batch["actions"]
+        b = actions.shape[0]
+        ds_idx = np.asarray(batch.get("dataset_index", np.zeros((b,), np.int32)))
+        out = _eval_device(
+            batch["image"], batch.get("wrist_image") if self.use_wrist else None, actions,
+            batch["proprio"] if self.use_proprio else None, jnp.asarray(ds_idx), self._st,
+            size=self.image_size, scale=self.eval_crop_scale, vocab=self.vocab_size,
             use_wrist=self.use_wrist, use_proprio=self.use_proprio)
         tokens, mask, start = self.tokenize(batch["instruction"])
         obs = Observation(image=out["image"], tokens=tokens, token_mask=mask, action_start=start,

@@ -47,6 +47,24 @@ class TransformSource:
         return {"kind": self.kind, "position": self.position, "loader": self.it.state()}
 
 
+# Episode layouts come from three disjoint seed streams (tests/training/test_seeds.py checks it):
+# training data from config.seed; held-out validation (open-loop episodes and the closed-loop
+# curve) from config.seed + VAL_SEED_OFFSET; the final evaluation from config.eval.seed
+# (configs/common.py: config.seed + EVAL_SEED_OFFSET). Recipes are chosen on validation only.
+VAL_SEED_OFFSET = 100_000
+EVAL_SEED_OFFSET = 200_000
+
+
+def val_seed(config) -> int:
+    return int(config.seed) + VAL_SEED_OFFSET
+
+
+def eval_seed(config) -> int:
+    ev = config.get("eval", {})
+    seed = ev.get("seed", None) if hasattr(ev, "get") else None
+    return int(seed) if seed is not None else int(config.seed) + EVAL_SEED_OFFSET
+
+
 def _dataset_names(config) -> list[tuple[str, float]]:
     return [(str(n), float(w)) for n, w in config.data.datasets]
 
@@ -105,6 +123,132 @@ def collect_to_memory(config, log=print, budget_s: float | None = None, num_envs
     if ds.num_episodes == 0:
         raise RuntimeError(f"the expert succeeded on no episode ({report['tasks']}); nothing to train on")
     return ds, report
+
+
+def collect_validation(config, log=print, progress: bool = False):
+    """config.collect.val_episodes held-out expert episodes per task (seed stream val_seed), in
+    memory under the training dataset's name (same spec, normalized with the TRAINING statistics).
+    None when the config collects no validation episodes."""
+    from evla_jax.data.memory import MemoryDataset
+    from evla_jax.sim import collect, tasks as sim_tasks
+
+    c = config.get("collect")
+    n = int(c.get("val_episodes", 0)) if c and c.get("enabled", False) else 0
+    if n <= 0:
+        return None
+    name = _dataset_names(config)[0][0]
+    ds = MemoryDataset(name, image_size=int(c.image_size), wrist=bool(c.get("wrist", False)))
+    tasks = _collect_tasks(config)
+    log(f"collecting {n} held-out validation episodes per task ({len(tasks)} tasks, seed {val_seed(config)})")
+    collect.collect(tasks, n, ds, image_size=int(c.image_size), wrist=ds.wrist,
+                    num_envs=min(int(c.get("num_envs", 16)), n * len(tasks)), seed=val_seed(config),
+                    nthread=os.cpu_count(), progress=progress)
+    return ds if ds.num_episodes else None
+
+
+def _collect_tasks(config):
+    from evla_jax.sim import tasks as sim_tasks
+
+    c = config.collect
+    tasks = sim_tasks.suite(c.suite)
+    only = c.get("tasks") or ()
+    if only:
+        only = only.split(",") if isinstance(only, str) else list(only)
+        tasks = tuple(sim_tasks.get_task(f"{c.suite}/{n}") for n in only)
+    return tasks
+
+
+def make_validation_hook(config, transform, val_ds, batch_size: int, log=print):
+    """(every, "val", fn): open-loop errors on the held-out episodes (training.validation)."""
+    from evla_jax.data.memory import make_memory_dataset
+    from evla_jax.training.validation import OpenLoopValidator, held_out_batches
+    from evla_jax.training import trainer
+
+    mcfg = trainer.model_config_from(config)
+    frames = val_ds.num_steps
+    n_batches = max(1, -(-frames // batch_size))
+    batches = held_out_batches(lambda: make_memory_dataset(
+        [(val_ds, 1.0)], batch_size=batch_size, chunk=mcfg.chunk_len, seed=val_seed(config),
+        image_size=mcfg.image_size, shuffle=False, shuffle_buffer=1, wrist=mcfg.use_wrist), n_batches)
+    state = {}
+
+    def fn(built, train_state):
+        if "v" not in state:
+            state["v"] = OpenLoopValidator(built.graphdef, mcfg, transform, batches)
+        return state["v"](train_state.trainable, train_state.frozen)
+
+    every = int(config.train.get("val_every", 0)) or max(1, int(config.train.steps) // 10)
+    return (every, "val", fn)
+
+
+def make_closed_loop_hook(config, transform, tokenizer):
+    """(every, "closed_loop", fn): success in the twin on fixed VALIDATION seeds (never the final
+    evaluation's), the current weights run through the evaluator as a restored policy would be."""
+    from evla_jax.data.augment import AugmentConfig
+    from evla_jax.data.datasets import get_spec
+    from evla_jax.evaluation import evaluate
+    from evla_jax.evaluation.policy import VLAPolicy
+    from evla_jax.training import trainer
+
+    mcfg = trainer.model_config_from(config)
+    name = _dataset_names(config)[0][0]
+    try:
+        mode = get_spec(name).action_mode
+    except (KeyError, ValueError):
+        mode = "delta"
+    crop = AugmentConfig().crop_scale if config.data.augment else 1.0
+    tasks = [t.name for t in _collect_tasks(config)] if config.get("collect") else None
+    ev = config.eval
+
+    def fn(built, train_state):
+        policy = VLAPolicy(model_config=mcfg, graphdef=built.graphdef,
+                           weights=(train_state.trainable, train_state.frozen),
+                           statistics=transform.statistics[0], tokenizer=tokenizer, crop_scale=crop,
+                           action_mode=mode, name="train")
+        r = evaluate(policy, ev.suite, ev.ensembler, int(config.train.get("eval_episodes", 2)),
+                     int(ev.num_envs), val_seed(config), None, videos=0, progress=False, tasks=tasks)
+        return {"success": r["success_rate"], "episodes": sum(c["episodes"] for c in r["per_cell"].values())}
+
+    return (int(config.train.eval_every), "closed_loop", fn)
+
+
+def plot_learning_curve(workdir: str, out: str | None = None) -> str | None:
+    """<workdir>/learning_curve.png: training loss, held-out open-loop L1 against the best constant
+    predictor, and closed-loop success on the validation seeds, against steps."""
+    from evla_jax.training.trainer import read_metrics
+
+    rows = read_metrics(workdir)
+    if not rows:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    kind = lambda k: [r for r in rows if r.get("kind", "train") == k]  # noqa: E731
+    tr, val, cl = kind("train"), kind("val"), kind("closed_loop")
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.6))
+    if tr:
+        ax[0].plot([r["step"] for r in tr], [r["loss"] for r in tr], lw=1)
+    ax[0].set(title="training loss (CE + L1)", xlabel="step")
+    if val:
+        st = [r["step"] for r in val]
+        ax[1].plot(st, [r["val_l1"] for r in val], "o-", label="policy (continuous chunk)")
+        ax[1].plot(st, [r["val_disc_l1"] for r in val], "s-", label="policy (discrete chunk)")
+        ax[1].plot(st, [r["val_l1_const"] for r in val], "k--", label="best constant action")
+        ax[1].legend(fontsize=8)
+    ax[1].set(title="held-out open-loop L1 (normalized)", xlabel="step")
+    if cl:
+        ax[2].plot([r["step"] for r in cl], [100 * r["success"] for r in cl], "o-")
+        ax[2].set_ylim(-3, 103)
+    ax[2].set(title="closed-loop success, validation seeds (%)", xlabel="step")
+    fig.tight_layout()
+    out = out or os.path.join(workdir, "learning_curve.png")
+    tmp = out + ".tmp.png"
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out
 
 
 def train_from_config(config, log=print, memory: dict | None = None, progress: bool = True) -> dict[str, Any]:
@@ -174,15 +318,36 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
     stats_path = save_statistics(stats, os.path.join(config.workdir, "dataset_statistics.json"))
     with open(stats_path) as f:
         stats_json = json.load(f)
+    hooks = []
+    if memory is not None and "__val__" in memory:
+        val_ds = memory["__val__"]
+    else:
+        val_ds = collect_validation(config, log)
+    if val_ds is not None:
+        hooks.append(make_validation_hook(config, transform, val_ds, int(config.train.batch_size), log))
+    if int(config.train.get("eval_every", 0)) > 0 and config.get("collect"):
+        hooks.append(make_closed_loop_hook(config, transform, tokenizer))
     result = trainer.run(config, source=source, statistics=stats_json, log=log,
-                         init_params=init_params, progress=progress)
-    out = {"train": result, "statistics": stats_json}
+                         init_params=init_params, progress=progress, hooks=tuple(hooks))
+    curve = plot_learning_curve(config.workdir)
+    out = {"train": result, "statistics": stats_json, "learning_curve": curve}
     if config.eval.enabled:
         from evla_jax.evaluation import evaluate_checkpoint
 
         out["eval"] = evaluate_checkpoint(config.workdir, suite=config.eval.suite,
                                           ensembler=config.eval.ensembler,
                                           episodes_per_task=config.eval.episodes_per_task,
-                                          num_envs=config.eval.num_envs, seed=config.seed,
-                                          out_dir=os.path.join(config.workdir, "eval"))
+                                          num_envs=config.eval.num_envs, seed=eval_seed(config),
+                                          out_dir=os.path.join(config.workdir, "eval"),
+                                          tasks=eval_tasks(config))
     return out
+
+
+def eval_tasks(config):
+    """The task names the final evaluation runs: config.collect.tasks when the config trains on
+    part of the suite (the CPU default may), else None (the whole suite)."""
+    c = config.get("collect")
+    if not c or not c.get("tasks"):
+        return None
+    only = c.tasks
+    return only.split(",") if isinstance(only, str) else list(only)

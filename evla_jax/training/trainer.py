@@ -122,10 +122,60 @@ class FakeSource:
         return {"kind": "fake", "seed": self.seed, "position": self.position}
 
 
+class MetricsLog:
+    """Rows of metrics, appended to <workdir>/metrics.jsonl (kept across resumes) and, where
+    TensorFlow imports, to TensorBoard event files in <workdir>/tensorboard."""
+
+    def __init__(self, workdir: str):
+        os.makedirs(workdir, exist_ok=True)
+        self.path = os.path.join(workdir, "metrics.jsonl")
+        self._tb = None
+        self._tb_dir = os.path.join(workdir, "tensorboard")
+
+    def write(self, row: dict) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        if self._tb is None:
+            try:
+                import tensorflow as tf  # noqa: PLC0415 (optional: the GPU image has no TensorFlow)
+
+                self._tb = tf.summary.create_file_writer(self._tb_dir)
+            except Exception:  # noqa: BLE001
+                self._tb = False
+        if self._tb:
+            import tensorflow as tf
+
+            with self._tb.as_default(step=int(row["step"])):
+                for k, v in row.items():
+                    if k != "step" and isinstance(v, (int, float)):
+                        tf.summary.scalar(k, v)
+            self._tb.flush()
+
+
+def read_metrics(workdir: str) -> list[dict]:
+    """The rows of <workdir>/metrics.jsonl (the last row per (step, kind) wins after a resume)."""
+    path = os.path.join(workdir, "metrics.jsonl")
+    if not os.path.exists(path):
+        return []
+    rows: dict = {}
+    with open(path) as f:
+        for line in f:
+            line = line.strip()
+            if line:
+                r = json.loads(line)
+                rows[(r["step"], r.get("kind", "train"))] = r
+    return [rows[k] for k in sorted(rows)]
+
+
 def run(config, source: Iterator | None = None, statistics: dict | None = None,
         preprocess: Callable | None = None, log: Callable[[str], None] = print,
-        progress: bool = True, mesh=None, init_params: Callable | None = None) -> dict:
-    """Train for config.train.steps optimizer steps, resuming from the latest checkpoint in workdir."""
+        progress: bool = True, mesh=None, init_params: Callable | None = None,
+        hooks: tuple = ()) -> dict:
+    """Train for config.train.steps optimizer steps, resuming from the latest checkpoint in workdir.
+
+    hooks: (every, name, fn) triples; fn(built, state) -> dict of floats runs after every `every`
+    optimizer steps and after the last one (held-out validation, closed-loop success). Their rows
+    go to history, the progress bar and <workdir>/metrics.jsonl with kind=name."""
     from tqdm.auto import tqdm
 
     built = build(config, mesh=mesh, preprocess=preprocess, init_params=init_params)
@@ -148,6 +198,8 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
         source.restore(data_pos)
 
     history = []
+    mlog = MetricsLog(config.workdir)
+    hook_post: dict = {}
     start = int(state.step)
     bar = tqdm(total=total_micro, initial=start, disable=not progress, dynamic_ncols=True,
                desc=config.name)
@@ -168,10 +220,22 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
                 t0, n0 = time.perf_counter(), micro
                 row = {"step": micro, **{k: float(v) for k, v in m.items()}, "samples_per_s": sps}
                 history.append(row)
+                mlog.write({"kind": "train", **row})
                 bar.set_postfix(loss=f"{row['loss']:.3f}", ce=f"{row['ce']:.3f}",
                                 l1=f"{row['l1']:.3f}", acc=f"{row['token_accuracy']:.2f}",
-                                sps=f"{sps:.1f}")
+                                sps=f"{sps:.1f}", **hook_post)
             bar.update(1)
+            opt_step = micro // accum
+            for every, name, fn in hooks:
+                if micro % accum == 0 and (opt_step % max(int(every), 1) == 0 or micro == total_micro):
+                    t_h = time.perf_counter()
+                    vals = {k: float(v) for k, v in fn(built, state).items()}
+                    row = {"step": micro, "kind": name, **vals, "seconds": time.perf_counter() - t_h}
+                    history.append(row)
+                    mlog.write(row)
+                    hook_post.update({k.replace("val_", "v_"): f"{v:.3g}" for k, v in vals.items()
+                                      if k in ("val_l1_ratio", "success")})
+                    t0, n0 = time.perf_counter(), micro  # the hook's time is not training throughput
             if micro % (config.train.save_every * accum) == 0 or micro == total_micro or stop.stop:
                 ckpt.save(micro, state, config=json.loads(config.to_json_best_effort()),
                           dataset_statistics=statistics, data_position=source.state(), force=True)

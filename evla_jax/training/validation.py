@@ -1,0 +1,112 @@
+"""Held-out validation while training: is the policy learning the task, or only the mean action?
+
+Token accuracy hides a policy that predicts the mean: most action tokens fall in the few bins
+around zero. So validation measures, on expert episodes that were never trained on:
+
+  val_l1        mean |cont - a| of the continuous chunk (normalized units, every step of the chunk)
+  val_l1_first  the same for the first action of the chunk (the one executed first)
+  val_disc_l1   mean |bin centre of the argmax token - a| of the discrete chunk
+  val_token_acc argmax token == target token (the number train.py used to report alone)
+  val_l1_const  the best constant predictor of the same targets (per-dimension median): a policy
+                that ignores its observation cannot do better than this
+  val_l1_ratio  val_l1 / val_l1_const: 1.0 = has learned nothing beyond the mean, 0 = perfect
+  val_corr      mean over dimensions of corr(predicted first action, target first action)
+
+Images go through the shared transform's INFERENCE path (the eval centre crop, no augmentation),
+exactly what a restored policy sees. Closed-loop success is not computed here (that needs the
+simulator); the training pipeline passes it in as another hook.
+
+    v = OpenLoopValidator(graphdef, model_config, transform, batches)   # loader-layout batches
+    metrics = v(state.trainable, state.frozen)                         # floats, "val_*" keys
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from evla_jax.actions import bins
+
+
+class OpenLoopValidator:
+    """Open-loop errors of both heads on fixed held-out batches (loader layout: image, proprio,
+    actions, pad_mask, instruction, dataset_index). The batches are prepared once."""
+
+    def __init__(self, graphdef, model_config, transform, batches: Sequence[dict]):
+        if not batches:
+            raise ValueError("OpenLoopValidator needs at least one held-out batch")
+        self.cfg = model_config
+        self.prepared = [transform.eval_batch(b) for b in batches]
+        vocab = model_config.vocab_size
+        n_act = model_config.num_action_tokens
+        lo = bins.first_bin_id(vocab)
+
+        def run(trainable, frozen, obs):
+            out = nnx.merge(graphdef, trainable, frozen)(obs)
+            ids = jnp.argmax(out.logits[:, :n_act, lo:vocab], axis=-1) + lo
+            b, k, d = out.cont_actions.shape
+            return out.cont_actions.astype(jnp.float32), ids.reshape(b, k, d).astype(jnp.int32)
+
+        self._run = jax.jit(run)
+        t = np.concatenate([np.asarray(tg["actions"]) for _, tg in self.prepared])  # "N K D"
+        self.targets = t
+        self.target_ids = np.concatenate([np.asarray(tg["action_ids"]) for _, tg in self.prepared])
+        self.const = np.median(t.reshape(-1, t.shape[-1]), axis=0)  # best constant under L1
+        self.vocab = vocab
+
+    @property
+    def num_examples(self) -> int:
+        return int(self.targets.shape[0])
+
+    def predict(self, trainable, frozen) -> tuple[np.ndarray, np.ndarray]:
+        cont, ids = [], []
+        for obs, _ in self.prepared:
+            c, i = self._run(trainable, frozen, obs)
+            cont.append(np.asarray(c))
+            ids.append(np.asarray(i))
+        return np.concatenate(cont), np.concatenate(ids)
+
+    def __call__(self, trainable, frozen) -> dict[str, float]:
+        cont, ids = self.predict(trainable, frozen)
+        return open_loop_metrics(cont, ids, self.targets, self.target_ids, self.const, self.vocab)
+
+
+def open_loop_metrics(cont: np.ndarray, ids: np.ndarray, targets: np.ndarray, target_ids: np.ndarray,
+                      const: np.ndarray, vocab_size: int) -> dict[str, float]:
+    """The val_* metrics of the module docstring from predictions and targets ("N K D")."""
+    cont, targets = np.asarray(cont, np.float64), np.asarray(targets, np.float64)
+    disc = np.asarray(bins.decode(np.asarray(ids), vocab_size), np.float64)
+    l1 = float(np.abs(cont - targets).mean())
+    l1_const = float(np.abs(np.asarray(const, np.float64) - targets).mean())
+    first_p, first_t = cont[:, 0], targets[:, 0]
+    corrs = []
+    for j in range(first_t.shape[-1]):
+        sp, st = first_p[:, j].std(), first_t[:, j].std()
+        if sp > 0 and st > 0:
+            corrs.append(float(np.corrcoef(first_p[:, j], first_t[:, j])[0, 1]))
+        else:
+            corrs.append(0.0)  # a constant prediction (or target) carries no information
+    return {
+        "val_l1": l1,
+        "val_l1_first": float(np.abs(first_p - first_t).mean()),
+        "val_disc_l1": float(np.abs(disc - targets).mean()),
+        "val_token_acc": float((np.asarray(ids) == np.asarray(target_ids)).mean()),
+        "val_l1_const": l1_const,
+        "val_l1_ratio": l1 / max(l1_const, 1e-12),
+        "val_corr": float(np.mean(corrs)),
+    }
+
+
+def held_out_batches(make_iterator: Any, num_batches: int) -> list[dict]:
+    """The first `num_batches` batches of a held-out loader (a fresh, seeded iterator)."""
+    it = make_iterator()
+    try:
+        return [next(it) for _ in range(num_batches)]
+    finally:
+        close = getattr(it, "close", None)
+        if close:
+            close()
