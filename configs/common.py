@@ -58,6 +58,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.mesh_fsdp = 1
     c.train.fsdp_min_size = 2**18  # parameters smaller than this stay replicated
     c.train.profile = False
+    c.train.time_budget_s = 0.0  # > 0: save and stop after this many seconds of training
 
     c.eval = ml_collections.ConfigDict()
     c.eval.enabled = False  # evaluate in the simulator at the end of training

@@ -22,7 +22,10 @@ def get_config(variant: str = "cpu"):
     c.data.augment = True
 
     # tasks: "" = the whole suite, else comma-separated names; num_envs: expert episodes per batch
-    c.collect = dict(enabled=True, suite="real", episodes=20, image_size=112, tasks="", num_envs=16)
+    # val_episodes: more expert episodes per task, collected in the same pass and held out (never
+    # trained on) for the open-loop validation while training (data_dir/<name>_val)
+    c.collect = dict(enabled=True, suite="real", episodes=20, val_episodes=2, image_size=112, tasks="",
+                     num_envs=16)
 
     c.optim.lr = 3e-4
     c.optim.schedule = "cosine"
@@ -66,6 +69,8 @@ def get_config(variant: str = "cpu"):
     elif variant == "debug":
         c.model.size = "debug"
         c.collect.episodes = 2
+        c.collect.val_episodes = 1
+        c.collect.num_envs = 3
         c.collect.image_size = 56
         c.data.datasets = [("evla_sim_real_debug", 1.0)]
         c.data.shuffle_buffer = 50

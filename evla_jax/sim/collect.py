@@ -77,6 +77,24 @@ def run_batch(env: cpu_env.CpuEnv, key, action_mode: str = "delta", record: bool
     return succ, episodes
 
 
+class HoldoutSink:
+    """A collection sink that keeps the first `train_per_task` successful episodes of every task
+    (by instruction) for `train` and hands the rest to `holdout`: one collect() call, one set of
+    compiled programs, and the held-out episodes are never trained on. Both sinks need add_episode."""
+
+    def __init__(self, train, holdout, train_per_task: int):
+        if train_per_task < 1:
+            raise ValueError(f"train_per_task={train_per_task}: need at least 1")
+        self.train, self.holdout, self.train_per_task = train, holdout, int(train_per_task)
+        self.counts: dict = {}
+
+    def add_episode(self, steps: dict, file_path=None) -> None:
+        key = str(steps["language_instruction"])
+        k = self.counts.get(key, 0)
+        self.counts[key] = k + 1
+        (self.train if k < self.train_per_task else self.holdout).add_episode(steps)
+
+
 def precompile(tasks, num_envs: int, workers: int | None = None) -> float:
     """Compile every task's jitted env and expert programs for batches of `num_envs`, in parallel
     threads (XLA compiles outside the GIL). They are per task (a Task is static under jit), so a
@@ -104,7 +122,7 @@ def precompile(tasks, num_envs: int, workers: int | None = None) -> float:
 def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bool = False,
             num_envs: int = 16, action_mode: str = "delta", seed: int = 0, order: str = "task",
             budget_s: float | None = None, nthread: int | None = None, progress: bool = True,
-            parallel_compile: bool = False, log=None) -> dict:
+            parallel_compile: bool = False, log=None, pad_batches: bool = False) -> dict:
     """Run the scripted expert for `episodes` episodes of each task, in batches of num_envs, and
     hand every successful episode to `sink.add_episode(steps)` (an EpisodeWriter, a
     data.memory.MemoryDataset; None: a dry run, nothing rendered).
@@ -115,6 +133,8 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
     per round). budget_s (order "round" only): a new round starts only while the last round's
     time still fits in the budget, so every task keeps the same number of episodes.
     parallel_compile: compile every task's programs first, in parallel (`precompile`).
+    pad_batches: run batches of num_envs even when fewer episodes are wanted (the extra ones are
+    dropped), so programs compiled for that batch size are reused instead of compiling new ones.
     Returns {"tasks": {name: {"success", "episodes", "rate"}}, "rounds" (batches every task had),
     "seconds", "compile_s" (of precompile), "steps" (of the episodes given to the sink)}.
     """
@@ -125,7 +145,7 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
     if budget_s is not None and order != "round":
         raise ValueError("budget_s needs order='round' (a budget cut mid-task would unbalance the tasks)")
     tasks = tuple(tasks)
-    n = min(num_envs, episodes)
+    n = num_envs if pad_batches else min(num_envs, episodes)
     batches = -(-episodes // n)
     plan = ([(ti, b) for ti in range(len(tasks)) for b in range(batches)] if order == "task"
             else [(ti, b) for b in range(batches) for ti in range(len(tasks))])

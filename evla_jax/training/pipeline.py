@@ -69,10 +69,18 @@ def _dataset_names(config) -> list[tuple[str, float]]:
     return [(str(n), float(w)) for n, w in config.data.datasets]
 
 
+def val_dataset_name(name: str) -> str:
+    """The held-out validation episodes of dataset `name` (collected with it, never trained on)."""
+    return f"{name}_val"
+
+
 def ensure_sim_dataset(config, log=print) -> None:
-    """Generate the simulator dataset with the scripted expert when it is missing."""
+    """Generate the simulator dataset with the scripted expert when it is missing: config.collect
+    .episodes per task into data_dir/<name>, and config.collect.val_episodes more per task into
+    data_dir/<name>_val (one collection pass: HoldoutSink). Both are written atomically."""
     if not config.get("collect") or not config.collect.get("enabled", False):
         return
+    from evla_jax.data.write import EpisodeWriter
     from evla_jax.sim import collect
 
     name = config.data.datasets[0][0]
@@ -80,11 +88,27 @@ def ensure_sim_dataset(config, log=print) -> None:
     if os.path.isdir(path) and any(os.scandir(path)):
         return
     c = config.collect
+    n_val = int(c.get("val_episodes", 0))
+    size, wrist = int(c.image_size), bool(c.get("wrist", False))
     log(f"dataset {path} is missing: collecting {c.episodes} expert episodes per task of suite "
-        f"{c.suite!r} (once)")
-    collect.main([f"--suite={c.suite}", f"--episodes={int(c.episodes)}", f"--out={config.data.data_dir}",
-                  f"--name={name}", f"--image_size={int(c.image_size)}", f"--seed={int(config.seed)}",
-                  f"--num_envs={int(c.get('num_envs', 16))}"] + ([f"--tasks={c.tasks}"] if c.get("tasks") else []))
+        f"{c.suite!r}" + (f" (+{n_val} held out for validation)" if n_val else "") + " (once)")
+    writer = EpisodeWriter(config.data.data_dir, name, size, wrist=wrist)
+    val_writer = EpisodeWriter(config.data.data_dir, val_dataset_name(name), size, wrist=wrist) if n_val else None
+    sink = collect.HoldoutSink(writer, val_writer, int(c.episodes)) if n_val else writer
+    try:
+        report = collect.collect(_collect_tasks(config), int(c.episodes) + n_val, sink, image_size=size,
+                                 wrist=wrist, num_envs=int(c.get("num_envs", 16)), seed=int(config.seed),
+                                 nthread=os.cpu_count(), parallel_compile=True, log=log)
+    except BaseException:
+        writer.abort()
+        if val_writer is not None:
+            val_writer.abort()
+        raise
+    if val_writer is not None:
+        val_writer.close()
+    writer.close()  # the training dataset last: its folder is what marks the collection complete
+    log(f"collected in {report['seconds']:.0f} s: " + ", ".join(
+        f"{k} {v['success']}/{v['episodes']}" for k, v in report["tasks"].items()))
 
 
 def collect_to_memory(config, log=print, budget_s: float | None = None, num_envs: int | None = None,
@@ -107,30 +131,31 @@ def collect_to_memory(config, log=print, budget_s: float | None = None, num_envs
         raise ValueError(f"in-process collection makes one dataset, the config mixes {[n for n, _ in names]}: "
                          f"pass the datasets in (train_from_config(..., memory=...))")
     ds = MemoryDataset(names[0][0], image_size=int(c.image_size), wrist=bool(c.get("wrist", False)))
+    n_val = int(c.get("val_episodes", 0))
+    val = MemoryDataset(names[0][0], image_size=ds.image_size, wrist=ds.wrist) if n_val else None
     envs = int(num_envs or c.get("num_envs", 16))
-    tasks = sim_tasks.suite(c.suite)
-    only = c.get("tasks") or ()
-    if only:
-        only = only.split(",") if isinstance(only, str) else list(only)
-        tasks = tuple(sim_tasks.get_task(f"{c.suite}/{n}") for n in only)
+    tasks = _collect_tasks(config)
     log(f"collecting {c.episodes} expert episodes per task of {len(tasks)} tasks of suite {c.suite!r} "
-        f"into memory ({envs} envs per batch, {int(c.image_size)} px)")
-    report = collect.collect(tasks, int(c.episodes), ds, image_size=int(c.image_size),
+        f"into memory ({envs} envs per batch, {int(c.image_size)} px)"
+        + (f", +{n_val} per task held out for validation" if n_val else ""))
+    sink = collect.HoldoutSink(ds, val, int(c.episodes)) if n_val else ds
+    report = collect.collect(tasks, int(c.episodes) + n_val, sink, image_size=int(c.image_size),
                              wrist=ds.wrist, num_envs=envs, seed=int(config.seed),
                              order="round" if budget_s is not None else "task", budget_s=budget_s,
                              nthread=nthread or os.cpu_count(), progress=progress, parallel_compile=True,
                              log=log)
     if ds.num_episodes == 0:
         raise RuntimeError(f"the expert succeeded on no episode ({report['tasks']}); nothing to train on")
+    report["holdout"] = val if val is not None and val.num_episodes else None
     return ds, report
 
 
 def collect_validation(config, log=print, progress: bool = False):
-    """config.collect.val_episodes held-out expert episodes per task (seed stream val_seed), in
-    memory under the training dataset's name (same spec, normalized with the TRAINING statistics).
-    None when the config collects no validation episodes."""
+    """Held-out validation episodes collected on their own (seed stream val_seed), in memory under
+    the training dataset's name: for datasets collected without val_episodes. None when the config
+    asks for none."""
     from evla_jax.data.memory import MemoryDataset
-    from evla_jax.sim import collect, tasks as sim_tasks
+    from evla_jax.sim import collect
 
     c = config.get("collect")
     n = int(c.get("val_episodes", 0)) if c and c.get("enabled", False) else 0
@@ -141,8 +166,8 @@ def collect_validation(config, log=print, progress: bool = False):
     tasks = _collect_tasks(config)
     log(f"collecting {n} held-out validation episodes per task ({len(tasks)} tasks, seed {val_seed(config)})")
     collect.collect(tasks, n, ds, image_size=int(c.image_size), wrist=ds.wrist,
-                    num_envs=min(int(c.get("num_envs", 16)), n * len(tasks)), seed=val_seed(config),
-                    nthread=os.cpu_count(), progress=progress)
+                    num_envs=int(c.get("num_envs", 16)), seed=val_seed(config), nthread=os.cpu_count(),
+                    progress=progress, pad_batches=True)
     return ds if ds.num_episodes else None
 
 
@@ -158,18 +183,20 @@ def _collect_tasks(config):
     return tasks
 
 
-def make_validation_hook(config, transform, val_ds, batch_size: int, log=print):
-    """(every, "val", fn): open-loop errors on the held-out episodes (training.validation)."""
-    from evla_jax.data.memory import make_memory_dataset
-    from evla_jax.training.validation import OpenLoopValidator, held_out_batches
-    from evla_jax.training import trainer
+def make_validation_hook(config, transform, make_val_iterator, log=print):
+    """(every, "val", fn): open-loop errors on every frame of the held-out episodes
+    (training.validation), read once through the loader (`make_val_iterator()`: one epoch, in order)."""
+    from evla_jax.training.validation import OpenLoopValidator
 
-    mcfg = trainer.model_config_from(config)
-    frames = val_ds.num_steps
-    n_batches = max(1, -(-frames // batch_size))
-    batches = held_out_batches(lambda: make_memory_dataset(
-        [(val_ds, 1.0)], batch_size=batch_size, chunk=mcfg.chunk_len, seed=val_seed(config),
-        image_size=mcfg.image_size, shuffle=False, shuffle_buffer=1, wrist=mcfg.use_wrist), n_batches)
+    mcfg = __import__("evla_jax.training.trainer", fromlist=["x"]).model_config_from(config)
+    it = make_val_iterator()
+    try:
+        batches = list(it)
+    finally:
+        it.close()
+    if not batches:
+        raise ValueError("the held-out validation dataset gave no batch")
+    log(f"validation: {sum(len(b['actions']) for b in batches)} held-out frames")
     state = {}
 
     def fn(built, train_state):
@@ -283,8 +310,10 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
         from evla_jax.data.memory import make_memory_dataset
 
         if memory is None:
-            ds, _ = collect_to_memory(config, log)
+            ds, rep = collect_to_memory(config, log)
             memory = {ds.name: ds}
+            if rep.get("holdout") is not None:
+                memory["__val__"] = rep["holdout"]
         missing = [n for n, _ in names if n not in memory]
         if missing:
             raise KeyError(f"config.data.datasets names {missing}, not among the in-memory datasets "
@@ -319,12 +348,25 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
     with open(stats_path) as f:
         stats_json = json.load(f)
     hooks = []
-    if memory is not None and "__val__" in memory:
-        val_ds = memory["__val__"]
+    val_kw = dict(loader_kw, seed=val_seed(config), shuffle=False, num_epochs=1, shuffle_buffer=1)
+    val_path = os.path.join(str(config.data.data_dir), val_dataset_name(names[0][0])) if kind == "rlds" else ""
+    if kind == "rlds" and os.path.isdir(val_path) and any(os.scandir(val_path)):
+        from evla_jax.data import make_dataset
+        from evla_jax.data.datasets import get_spec
+
+        spec = get_spec(names[0][0]).renamed(val_dataset_name(names[0][0]))
+        make_val = lambda: make_dataset([(spec, 1.0)], config.data.data_dir, **val_kw)  # noqa: E731
     else:
-        val_ds = collect_validation(config, log)
-    if val_ds is not None:
-        hooks.append(make_validation_hook(config, transform, val_ds, int(config.train.batch_size), log))
+        val_ds = memory.get("__val__") if memory is not None else None
+        if val_ds is None:
+            val_ds = collect_validation(config, log)
+        make_val = None
+        if val_ds is not None:
+            from evla_jax.data.memory import make_memory_dataset
+
+            make_val = lambda: make_memory_dataset([(val_ds, 1.0)], **val_kw)  # noqa: E731
+    if make_val is not None:
+        hooks.append(make_validation_hook(config, transform, make_val, log))
     if int(config.train.get("eval_every", 0)) > 0 and config.get("collect"):
         hooks.append(make_closed_loop_hook(config, transform, tokenizer))
     result = trainer.run(config, source=source, statistics=stats_json, log=log,

@@ -136,8 +136,9 @@ class MetricsLog:
         with open(self.path, "a") as f:
             f.write(json.dumps(row) + "\n")
         if self._tb is None:
-            try:
-                import tensorflow as tf  # noqa: PLC0415 (optional: the GPU image has no TensorFlow)
+            try:  # optional: the GPU image has no TensorFlow, and TF needs the tensorboard package
+                import tensorboard  # noqa: F401
+                import tensorflow as tf
 
                 self._tb = tf.summary.create_file_writer(self._tb_dir)
             except Exception:  # noqa: BLE001
@@ -198,6 +199,8 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
         source.restore(data_pos)
 
     history = []
+    budget_s = float(config.train.get("time_budget_s", 0) or 0)  # 0: no limit
+    t_run = time.monotonic()
     mlog = MetricsLog(config.workdir)
     hook_post: dict = {}
     start = int(state.step)
@@ -226,8 +229,9 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
                                 sps=f"{sps:.1f}", **hook_post)
             bar.update(1)
             opt_step = micro // accum
+            over = budget_s > 0 and time.monotonic() - t_run > budget_s and micro % accum == 0
             for every, name, fn in hooks:
-                if micro % accum == 0 and (opt_step % max(int(every), 1) == 0 or micro == total_micro):
+                if micro % accum == 0 and (opt_step % max(int(every), 1) == 0 or micro == total_micro or over):
                     t_h = time.perf_counter()
                     vals = {k: float(v) for k, v in fn(built, state).items()}
                     row = {"step": micro, "kind": name, **vals, "seconds": time.perf_counter() - t_h}
@@ -236,11 +240,15 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
                     hook_post.update({k.replace("val_", "v_"): f"{v:.3g}" for k, v in vals.items()
                                       if k in ("val_l1_ratio", "success")})
                     t0, n0 = time.perf_counter(), micro  # the hook's time is not training throughput
-            if micro % (config.train.save_every * accum) == 0 or micro == total_micro or stop.stop:
+            if micro % (config.train.save_every * accum) == 0 or micro == total_micro or stop.stop or over:
                 ckpt.save(micro, state, config=json.loads(config.to_json_best_effort()),
                           dataset_statistics=statistics, data_position=source.state(), force=True)
             if stop.stop:
                 log(f"stopped by signal at micro-step {micro}; checkpoint saved")
+                break
+            if over:
+                log(f"train.time_budget_s={budget_s:.0f} reached at micro-step {micro} of {total_micro}; "
+                    f"checkpoint saved (run again to continue)")
                 break
     bar.close()
     ckpt.close()

@@ -1,0 +1,27 @@
+# Device call for issue 16 (one H100, about 9.5 min): two processes share the GPU.
+#  A: the CPU default's model size (configs/sim.py:cpu, 56 px) in recipe variants, trained on the
+#     GPU (the same learning, minutes instead of hours), judged on held-out episodes and
+#     validation seeds only;
+#  B: the `small` model recipe (configs/sim.py:gpu, 112 px): collect, train with held-out
+#     validation and a closed-loop curve, then the final evaluation on the EVALUATION seeds.
+# Each writes its JSON after every variant; the tables are printed last.
+#   carry: .wheels (benchmarks/fetch_wheels.sh)
+source benchmarks/gpu_setup.sh
+export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
+mkdir -p "$OUT/cpu" "$OUT/gpu"
+A_VARIANTS=${A_VARIANTS:-"p_lr1e3: model.overrides.use_proprio=True optim.lr=1e-3 train.steps=2000 optim.total_steps=2000 ; \
+np_lr1e3: optim.lr=1e-3 train.steps=2000 optim.total_steps=2000 ; \
+p_lr1e3_noaug: model.overrides.use_proprio=True optim.lr=1e-3 train.steps=2000 optim.total_steps=2000 data.augment=False ; \
+p_lr1e3_d2: model.overrides.use_proprio=True model.overrides.llm_depth=2 optim.lr=1e-3 train.steps=2000 optim.total_steps=2000 ; \
+p_lr1e3_4k: model.overrides.use_proprio=True optim.lr=1e-3 train.steps=4000 optim.total_steps=4000 ; \
+p_lr3e4: model.overrides.use_proprio=True train.steps=2000 optim.total_steps=2000"}
+B_VARIANTS=${B_VARIANTS:-"small: model.overrides.use_proprio=True train.steps=4000 optim.total_steps=4000 train.time_budget_s=210 train.eval_every=1000 train.eval_episodes=2"}
+timeout 560 python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 48 \
+  --val_episodes 3 --eval_episodes 4 --eval_num_envs 48 --num_envs 48 --total_s 545 \
+  --variants "$A_VARIANTS" > "$OUT/a.log" 2>&1 &
+timeout 575 python benchmarks/learning_sweep.py --out "$OUT/gpu" --work /tmp/lw_gpu --base gpu --episodes 150 \
+  --collect_s 100 --val_episodes 3 --eval_episodes 4 --final_eval_episodes 50 --eval_num_envs 50 --num_envs 50 \
+  --total_s 560 --copy_curves --variants "$B_VARIANTS" > "$OUT/b.log" 2>&1 &
+wait
+grep -v -i "warp" "$OUT/a.log" | tail -12
+grep -v -i "warp" "$OUT/b.log" | tail -8
