@@ -314,7 +314,10 @@ def test_calibrator_percentiles_of_successful_episodes(tmp_path):
     np.testing.assert_allclose(rthr, [90.0, 0.06, table["a"][1]], rtol=1e-6)
     path = tmp_path / "calib.json"
     cal.save(str(path))
-    assert load_thresholds(str(path)) == pytest.approx({"a": table["a"], "b": table["b"]})
+    back = load_thresholds(str(path))
+    assert sorted(back) == ["a", "b"]  # pytest.approx takes no nested dicts (pytest >= 9.2): per task
+    for task in ("a", "b"):
+        assert back[task] == pytest.approx(table[task], rel=1e-12)  # JSON keeps the float64 values
     assert json.loads(path.read_text())["tasks"]["a"]["episodes"] == 2
     state = ens.with_thresholds(ens.get_ensembler("adahorizon").init(3), thr, rthr)
     np.testing.assert_allclose(np.asarray(state.threshold), thr)

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from evla_jax.actions import tokenizer as tok
+from tests.require import require_modules
 
 
 def test_byte_tokenizer_layout():
@@ -29,7 +30,7 @@ def test_too_long_instruction_is_a_clear_error():
 
 
 def test_sentencepiece_tokenizer_appends_space_marker(tmp_path):
-    spm = pytest.importorskip("sentencepiece")
+    (spm,) = require_modules("sentencepiece", hint="pip install -e .")
     corpus = tmp_path / "corpus.txt"
     lines = [
         "In: What action should the robot take to pick up the block?",

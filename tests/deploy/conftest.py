@@ -85,11 +85,11 @@ class PtyCore:
 def core_lib():
     import shutil
 
-    if shutil.which("gcc") is None:
-        pytest.skip("host gcc is missing: apt-get install gcc")
-    import build as fw_build  # firmware/build.py
+    from tests.firmware.conftest import FIRMWARE_ENV, _load
+    from tests.require import require
 
-    from tests.firmware.conftest import _load
+    require(shutil.which("gcc"), "host gcc is missing: apt-get install gcc", env=FIRMWARE_ENV)
+    import build as fw_build  # firmware/build.py
 
     return _load(fw_build.build_host_core())
 

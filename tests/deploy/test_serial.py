@@ -110,9 +110,12 @@ def test_a_missing_port_is_reported():
 def test_serial_arm_drives_the_simulated_uno():
     import build as fw_build
 
+    from tests.firmware.conftest import FIRMWARE_ENV
+    from tests.require import require
+
     missing = fw_build.missing_tools() + fw_build.missing_sim()
-    if missing:
-        pytest.skip(f"AVR toolchain / simavr missing: {missing}")
+    require(not missing, f"AVR toolchain / simavr missing ({', '.join(missing)}): "
+            f"apt-get install {fw_build.APT_PACKAGES}", env=FIRMWARE_ENV)
     elf, harness = fw_build.build_sketch().elf, fw_build.build_harness()
     proc = subprocess.Popen([str(harness), str(elf), "60"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, bufsize=1)

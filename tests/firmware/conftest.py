@@ -1,7 +1,7 @@
 """Fixtures for the firmware tests: the C core built for the host and driven through ctypes, the
 Uno sketch built with avr-gcc, and the simavr harness.  Each fixture builds what it needs
 (firmware/build.py caches by content) and skips with the missing package named when a
-toolchain is absent."""
+toolchain is absent (fails instead under CI=true or EVLA_REQUIRE_FIRMWARE_TOOLS=1: tests/require.py)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,10 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 if str(ROOT) not in sys.path:  # deploy/, however pytest is started
     sys.path.insert(0, str(ROOT))
+
+from tests.require import skip_or_fail  # noqa: E402
+
+FIRMWARE_ENV = "EVLA_REQUIRE_FIRMWARE_TOOLS"  # =1: a missing toolchain fails even outside CI
 
 
 def _load_build_module():
@@ -124,10 +128,8 @@ class Core:
 
 
 def _skip(reason: str):
-    """Skip, or fail where CI sets EVLA_REQUIRE_FIRMWARE_TOOLS=1 (it installs the toolchain)."""
-    if os.environ.get("EVLA_REQUIRE_FIRMWARE_TOOLS") == "1":
-        pytest.fail(reason)
-    pytest.skip(reason)
+    """Skip, or fail under CI=true or EVLA_REQUIRE_FIRMWARE_TOOLS=1 (both install the toolchain)."""
+    skip_or_fail(reason, env=FIRMWARE_ENV)
 
 
 @pytest.fixture(scope="session")

@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from deploy import protocol as hp
+from tests.require import require_modules
 
 
 def c_crc(lib, data: bytes) -> int:
@@ -42,7 +43,7 @@ def test_crc_matches_binascii(core_lib, data):
 
 
 def cobs_reference():
-    cobs = pytest.importorskip("cobs.cobs", reason="pip install cobs (independent COBS reference)")
+    (cobs,) = require_modules("cobs.cobs", hint="pip install -e '.[test]' (cobs: the independent COBS reference)")
     return cobs
 
 

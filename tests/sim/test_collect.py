@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from evla_jax.sim import collect, tasks
+from tests.require import require_modules
 
 
 def test_libero_gripper_convention():
@@ -14,7 +15,7 @@ def test_libero_gripper_convention():
 
 
 def test_collect_writes_rlds(tmp_path):
-    tfds = pytest.importorskip("tensorflow_datasets")
+    (tfds,) = require_modules("tensorflow_datasets", hint="pip install -e .")
     report = collect.main(["--suite=real", "--tasks=close_drawer", "--episodes=2", "--num_envs=2",
                            "--image_size=32", f"--out={tmp_path}", "--name=tiny", "--seed=1"])
     assert report["tasks"]["close_drawer"]["success"] == 2

@@ -1,6 +1,8 @@
 """The ray-cast renderer against MuJoCo's own: C ray casting per pixel, and the OpenGL renderer
-(segmentation, depth, flat colours) where an OpenGL backend (OSMesa / EGL) is available."""
+(segmentation, depth, flat colours) where an OpenGL backend (OSMesa / EGL) is installed (skipped
+without one here; a failure in CI, which installs libosmesa6)."""
 
+import ctypes.util
 import os
 import subprocess
 import sys
@@ -13,6 +15,7 @@ import pytest
 from mujoco import mjx
 
 from evla_jax.sim import layout, model as sim_model, render, tasks
+from tests.require import require
 
 H = W = 48
 
@@ -75,17 +78,18 @@ np.savez(out, seg=seg, rgb=r2.render())
 
 def _gl_render(qpos, tmp_path):
     """MuJoCo's OpenGL renderer in a subprocess (MUJOCO_GL must be set before mujoco is imported)."""
+    backend = os.environ.get("MUJOCO_GL", "osmesa")
+    lib = {"osmesa": "OSMesa", "egl": "EGL", "glfw": "glfw"}.get(backend)
+    require(lib is not None and ctypes.util.find_library(lib),
+            f"no OpenGL backend library for MUJOCO_GL={backend!r} (lib{lib}): apt-get install libosmesa6")
     np.save(tmp_path / "qpos.npy", qpos)
-    env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "osmesa"),
-               PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", os.environ.get("MUJOCO_GL", "osmesa")))
+    env = dict(os.environ, MUJOCO_GL=backend, PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", backend))
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     r = subprocess.run([sys.executable, "-c", _GL_SCRIPT, str(tmp_path / "qpos.npy"), str(H), str(W),
                         str(tmp_path / "gl.npz")], env=env, capture_output=True, text=True, timeout=300)
-    if r.returncode != 0:
-        if "GL" in r.stderr or "osmesa" in r.stderr.lower() or "egl" in r.stderr.lower():
-            pytest.skip(f"no MuJoCo OpenGL backend (apt-get install libosmesa6): {r.stderr[-300:]}")
-        raise AssertionError(r.stderr[-2000:])
+    # the backend's library is there, so a failure (a broken context included) is a failure
+    assert r.returncode == 0, f"MuJoCo's OpenGL renderer (MUJOCO_GL={backend}) failed:\n{r.stderr[-2000:]}"
     g = np.load(tmp_path / "gl.npz")
     return g["seg"], g["rgb"]
 

@@ -6,8 +6,7 @@ import pytest
 
 from evla_jax.actions import bins
 from evla_jax.training.loss import LossConfig, action_loss
-
-torch = pytest.importorskip("torch")
+from tests.require import require_modules
 
 
 def _case(seed=0, b=3, k=8, d=7, v=600, vocab=515):
@@ -22,6 +21,7 @@ def _case(seed=0, b=3, k=8, d=7, v=600, vocab=515):
 
 
 def test_loss_matches_torch():
+    (torch,) = require_modules("torch")
     logits, cont, ids, actions, pad = _case()
     b, k, d = actions.shape
     loss, m = action_loss(jnp.asarray(logits), jnp.asarray(cont), jnp.asarray(ids),

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from evla_jax.models.config import get_model_config
+from tests.require import TORCH_ORACLE, require_modules
 
 STATS = {"libero_spatial_no_noops": {"action": {"q01": [-0.9] * 7, "q99": [0.9] * 7, "mask": [True] * 6 + [False],
                                                  "mean": [0.0] * 7, "std": [1.0] * 7, "min": [-1.0] * 7,
@@ -28,9 +29,12 @@ def debug_cfg(**kw):
 
 
 def need_torch():
-    """Skip unless the PyTorch test extras (torch, timm, transformers) are installed."""
-    for m in ("torch", "timm", "transformers"):
-        pytest.importorskip(m)
+    """The PyTorch oracle (torch, torchvision, timm, transformers) must import: skip without it here,
+    fail under CI=true (tests/require.py). Modules use `pytestmark = TORCH_MARK` instead."""
+    require_modules(*TORCH_ORACLE)
+
+
+TORCH_MARK = pytest.mark.requires(*TORCH_ORACLE)
 
 
 def openvla_config(cfg, spec) -> dict:

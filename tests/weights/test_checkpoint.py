@@ -15,9 +15,9 @@ from evla_jax.weights.checkpoint import (ImportedCheckpointError, load_config, l
                                          param_leaves, read_params)
 from evla_jax.weights.checkpoint import abstract_params
 from evla_jax.weights.import_openvla import import_openvla
-from tests.weights.conftest import lora_init_state, need_torch
+from tests.weights.conftest import TORCH_MARK, lora_init_state
 
-need_torch()
+pytestmark = TORCH_MARK
 
 
 @pytest.fixture(scope="module")

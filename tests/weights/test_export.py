@@ -23,9 +23,9 @@ from evla_jax.weights.export_hf import main as export_main
 from evla_jax.weights.import_openvla import import_openvla
 from evla_jax.weights.safetensors_io import SafetensorsReader, open_checkpoint
 from tests.weights.conftest import STATS as STATS_DICT
-from tests.weights.conftest import lora_init_state, need_torch, torch_inputs
+from tests.weights.conftest import TORCH_MARK, lora_init_state, torch_inputs
 
-need_torch()
+pytestmark = TORCH_MARK
 RTOL, ATOL = 1e-4, 3e-5
 
 

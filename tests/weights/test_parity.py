@@ -17,9 +17,9 @@ from flax import nnx
 from evla_jax.models.lora import trainable_filter
 from evla_jax.models.vla import policy_from_forward
 from evla_jax.weights.checkpoint import make_init_params
-from tests.weights.conftest import STATS, TOKENIZER_BYTES, lora_init_state, need_torch, torch_inputs
+from tests.weights.conftest import STATS, TOKENIZER_BYTES, TORCH_MARK, lora_init_state, torch_inputs
 
-need_torch()
+pytestmark = TORCH_MARK
 RTOL = 1e-4
 ATOL = {"vision": 3e-5, "projector": 3e-5, "llm": 3e-5, "logits": 3e-5, "actions": 3e-5}
 

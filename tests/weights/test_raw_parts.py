@@ -9,9 +9,9 @@ import pytest
 from evla_jax.weights.checkpoint import read_params, abstract_params
 from evla_jax.weights.import_openvla import main as import_main
 from evla_jax.weights.import_openvla import import_openvla
-from tests.weights.conftest import need_torch
+from tests.weights.conftest import TORCH_MARK
 
-need_torch()
+pytestmark = TORCH_MARK
 
 
 @pytest.fixture(scope="module")

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from evla_jax.weights import safetensors_io as st
+from tests.require import require_modules
 
 
 def _items(g):
@@ -50,7 +51,7 @@ def test_written_files_read_back_by_the_library_and_by_us(tmp_path):
             pass
     for k, v in lib.items():
         np.testing.assert_array_equal(v, arrays[k])
-    torch = pytest.importorskip("torch")
+    (torch,) = require_modules("torch")
     from safetensors.torch import load_file as tload
 
     for n in names:
@@ -62,7 +63,7 @@ def test_written_files_read_back_by_the_library_and_by_us(tmp_path):
 
 
 def test_library_files_read_by_us(tmp_path):
-    torch = pytest.importorskip("torch")
+    (torch,) = require_modules("torch")
     from safetensors.torch import save_file
 
     x = torch.randn(5, 3).to(torch.bfloat16)
