@@ -110,3 +110,25 @@ def pytest_make_collect_report(collector):
         rep.outcome = "failed"
         rep.longrepr = f"{collector.nodeid} skipped at import under CI=true: {_reason(rep.longrepr)}"
     return rep
+
+
+# --------------------------------------------------------------------------- after the run
+
+def skipped_in_junit(path: str) -> list[str]:
+    """"classname::name: message" of every skipped test case of a pytest junit XML report (xfails,
+    which junit also writes as skips, left out)."""
+    import xml.etree.ElementTree as ET
+
+    return [f"{tc.get('classname')}::{tc.get('name')}: {s.get('message', '')}"
+            for tc in ET.parse(path).getroot().iter("testcase")
+            for s in tc.findall("skipped") if s.get("type") != "pytest.xfail"]
+
+
+if __name__ == "__main__":  # python -m tests.require JUNIT.xml: scripts/test.sh's check under CI=true
+    import sys
+
+    found = skipped_in_junit(sys.argv[1])
+    if found:
+        print(f"{len(found)} test(s) skipped under CI=true, where every selected test must run:", *found,
+              sep="\n  ", file=sys.stderr)
+    sys.exit(1 if found else 0)
