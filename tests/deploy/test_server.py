@@ -46,13 +46,16 @@ def test_wire_refuses_objects_and_malformed_frames():
 
 
 class Counter:
-    """A session whose answers count its own calls: per-connection state is visible."""
+    """A session whose answers count its own calls: per-connection state is visible. It records
+    every reset it receives; a new task starts its chunks over."""
 
     def __init__(self):
-        self.p, self.resets = HoverPolicy(), 0
+        self.p, self.resets = HoverPolicy(), []
 
     def reset(self, new_task=False):
-        self.resets += 1
+        self.resets.append(new_task)
+        if new_task:
+            self.p = HoverPolicy()
 
     def infer(self, image, instruction, proprio=None):
         if instruction == "explode":
@@ -61,14 +64,24 @@ class Counter:
 
 
 @pytest.fixture
-def server():
-    s = PolicyServer(Counter, {"input_size": 32, "action_mode": "absolute", "chunk_len": 8, "name": "t"},
+def sessions():
+    """The server's sessions, one per connection, in the order the connections came."""
+    return []
+
+
+@pytest.fixture
+def server(sessions):
+    def make_session():
+        sessions.append(Counter())
+        return sessions[-1]
+
+    s = PolicyServer(make_session, {"input_size": 32, "action_mode": "absolute", "chunk_len": 8, "name": "t"},
                      TOKEN, port=0).start()
     yield s
     s.stop()
 
 
-def test_infer_over_websocket_with_server_timing(server):
+def test_infer_over_websocket_with_server_timing(server, sessions):
     url = f"ws://127.0.0.1:{server.port}"
     a, b = RemotePolicy(url, token=TOKEN), RemotePolicy(url, token=TOKEN)
     try:
@@ -84,7 +97,15 @@ def test_infer_over_websocket_with_server_timing(server):
         assert first.horizon == 4 and first.actions.dtype == np.float32
         t = first.timing
         assert t["server"]["policy_ms"] >= 0 and 0 <= t["server_ms"] <= t["total_ms"]
-        a.reset(new_task=True)
+        third = ref.infer(img, "x").actions  # what a would answer next without a new task
+        assert len(sessions) == 2 and sessions[0].resets == sessions[1].resets == []
+        a.reset()
+        a.reset(new_task=True)  # reaches a's session only, with its flag; a starts its chunks over
+        assert sessions[0].resets == [False, True] and sessions[1].resets == []
+        np.testing.assert_array_equal(a.infer(img, "hover").actions, first.actions)
+        np.testing.assert_array_equal(b.infer(img, "hover").actions, second.actions)  # b's 2nd call
+        np.testing.assert_array_equal(a.infer(img, "hover").actions, second.actions)
+        assert not np.array_equal(third, first.actions)  # so the check above can fail
         with pytest.raises(RuntimeError, match="boom"):
             a.infer(img, "explode")
         assert a.infer(img, "hover").horizon == 4  # the server keeps serving after an error

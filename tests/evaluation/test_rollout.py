@@ -2,6 +2,7 @@
 expert's own episodes (same success, same lengths) under every ensembler that executes what it
 is given; zeros give 0%."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -10,7 +11,23 @@ from evla_jax.evaluation import rollout
 from evla_jax.sim import cpu_env
 from evla_jax.sim import tasks as sim_tasks
 
-TASK = "pick_block_away"
+TASK = "pick_block_away"  # task 0 of suite "real" (suite 0)
+
+
+def hand_episode_keys(seed, suite_index, task_index, episodes):
+    """The episode keys as the evaluator documents them, spelled out with jax.random alone:
+    fold_in(fold_in(fold_in(key(seed), suite), task), episode), one episode at a time."""
+    f = jax.random.fold_in
+    return jax.numpy.stack([f(f(f(jax.random.key(seed), suite_index), task_index), int(e)) for e in episodes])
+
+
+def test_episode_keys_follow_the_documented_chain():
+    kd = lambda k: np.asarray(jax.random.key_data(k)).tolist()  # noqa: E731
+    assert kd(rollout.episode_keys(3, "real", 0, np.arange(3))) == kd(hand_episode_keys(3, 0, 0, range(3)))
+    # "ood_env" is suite 2, "close_drawer" task 11 of it: the same chain, and its bits pinned (threefry)
+    assert kd(rollout.episode_keys(7, "ood_env", 11, [5])) == kd(hand_episode_keys(7, 2, 11, [5]))
+    assert kd(hand_episode_keys(7, 2, 11, [5])) == [[2817206571, 3405470385]]
+    assert kd(hand_episode_keys(3, 0, 0, range(3)))[1] == [2985046376, 843442758]
 
 
 def _expert_alone(task, keys):
@@ -35,7 +52,7 @@ def test_expert_actions_give_the_experts_episodes():
     out = rollout.evaluate(P.ExpertPolicy(), "in_distribution", cells, episodes_per_task=E, num_envs=12,
                            seed=3, tasks=[TASK], backend="cpu", progress=False)
     task = sim_tasks.get_task(f"real/{TASK}")
-    ref_s, ref_len = _expert_alone(task, rollout.episode_keys(3, "real", 0, np.arange(E)))
+    ref_s, ref_len = _expert_alone(task, hand_episode_keys(3, 0, 0, range(E)))
     assert ref_s.any(), "the reference expert should succeed somewhere for this test to mean anything"
     recs = out["records"]
     assert len(recs) == E * len(cells)

@@ -8,6 +8,9 @@ from evla_jax.evaluation import policy as P
 from evla_jax.evaluation import rollout, sweep
 from evla_jax.sim import tasks as sim_tasks
 from tests.evaluation.test_rollout import _expert_alone  # the expert closed loop, no evaluator
+from tests.evaluation.test_rollout import hand_episode_keys  # the keys' chain, spelled out
+
+TASK_INDEX = {"open_drawer": 10, "close_drawer": 11}  # in suite "real" (suite 0): a fixed order
 
 TASKS = ["open_drawer", "close_drawer"]
 
@@ -34,10 +37,11 @@ def test_rounds_are_new_seeds_of_the_expert_and_compile_once():
     assert (m["rounds"], m["complete_rounds"], m["episodes_per_task"], m["seeds"]) == (2, 2, 4, [3, 4])
     assert len(res.records) == 2 * len(TASKS) * len(cells) * 2
     names = [t.name for t in sim_tasks.suite("real")]
+    assert {n: names.index(n) for n in TASKS} == TASK_INDEX
     for seed in (3, 4):
         for name in TASKS:
             task = sim_tasks.get_task(f"real/{name}")
-            keys = rollout.episode_keys(seed, "real", names.index(name), np.arange(2))
+            keys = hand_episode_keys(seed, 0, TASK_INDEX[name], range(2))
             ref_s, ref_len = _expert_alone(task, keys)
             for c in cells:
                 rs = sorted((r for r in res.records if (r["seed"], r["task"], r["cell"]) == (seed, name, c.label)),

@@ -1,9 +1,10 @@
-"""collect.py end to end: a tiny RLDS dataset written through EpisodeWriter and read back by tfds."""
+"""collect.py end to end: a tiny RLDS dataset written through EpisodeWriter and read back by tfds,
+whose observations and actions line up (replayed from the same resets, they give the same episodes)."""
 
 import numpy as np
 import pytest
 
-from evla_jax.sim import collect, tasks
+from evla_jax.sim import collect, cpu_env, tasks
 from tests.require import require_modules
 
 
@@ -36,6 +37,47 @@ def test_collect_writes_rlds(tmp_path):
     assert steps[-1]["reward"] == 1.0 and sum(s["reward"] for s in steps) == 1.0
     # state is the proprio: fingers open at the start of an episode
     np.testing.assert_allclose(steps[0]["observation"]["state"][6:], 0.035, atol=2e-3)
+    _replay_lines_up(tfds, eps, seed=1, size=32)
+
+
+def _replay_lines_up(tfds, eps, seed, size):
+    """Observations and actions line up: the recorded episodes replayed from the same resets.
+    At every step t the scripted expert, given the state recorded at t, chooses the recorded
+    action t, and applying action t to state t gives the recorded state (and image) t + 1; the
+    episode ends at the step its success latches. collect's batch 0 of task 0 runs on
+    split(fold_in(fold_in(key(seed), 0), 0)) = (reset key, expert key), split again per env."""
+    import jax
+
+    task = tasks.get_task("close_drawer")
+    k_reset, k_exp = jax.random.split(jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), 0), 0))
+    env = cpu_env.CpuEnv(task, 2, image_size=size)
+    obs = env.reset(jax.random.split(k_reset, 2))
+    env.expert_init(jax.random.split(k_exp, 2))
+    rec = [{k: np.stack([s["observation"][k] for s in tfds.as_numpy(ep["steps"])]) for k in ("state", "joint_state",
+                                                                                            "image")}
+           for ep in eps]
+    for r, ep in zip(rec, eps):
+        r["action"] = np.stack([s["action"] for s in tfds.as_numpy(ep["steps"])])
+    # which env wrote which episode (tfds keeps no order): the reset state tells
+    order = [int(np.argmin([np.abs(r["state"][0] - obs["proprio"][i]).max() for r in rec])) for i in range(2)]
+    assert sorted(order) == [0, 1]
+    rec = [rec[j] for j in order]
+    T = max(len(r["action"]) for r in rec)
+    for t in range(T):
+        live = [i for i in range(2) if t < len(rec[i]["action"])]
+        expert = env.expert_action()
+        act = np.zeros((2, 7), np.float32)
+        for i in live:
+            np.testing.assert_allclose(obs["proprio"][i], rec[i]["state"][t], atol=1e-6, err_msg=f"env {i} t {t}")
+            np.testing.assert_allclose(obs["joint_state"][i], rec[i]["joint_state"][t], atol=1e-6)
+            assert np.abs(obs["image"][i].astype(int) - rec[i]["image"][t]).mean() < 4  # JPEG
+            act[i] = rec[i]["action"][t]
+            act[i, 6] = (1.0 - act[i, 6]) / 2.0  # LIBERO raw -> env gripper (1 open .. 0 closed)
+            np.testing.assert_allclose(expert[i], act[i], atol=1e-6, err_msg=f"env {i} t {t}")
+        obs, done, succ = env.step(act)
+        for i in live:  # done exactly after the last recorded step
+            assert done[i] == (t == len(rec[i]["action"]) - 1) and succ[i] == done[i], (i, t)
+    env.close()
 
 
 def test_collect_rejects_bad_args(tmp_path):

@@ -58,9 +58,11 @@ def test_grasped_object_stays_in_gripper_while_carried():
     assert carried >= 6
 
 
-@pytest.mark.parametrize("name", ["pick_rock_left"])  # the drawer: test_collect.py
-def test_expert_succeeds_ci(name):
-    succ, _ = _run(tasks.get_task(name), 4, seed=3)
+@pytest.mark.parametrize("name,n", [("pick_rock_left", 4), ("stack_block_on_block2", 2)])  # the drawer: test_collect.py
+def test_expert_succeeds_ci(name, n):
+    """CI's slice of the per-task check below: a pick-and-place and the stacking task (each kind
+    of the expert's plan but the drawer's, which test_collect.py covers), a few envs each."""
+    succ, _ = _run(tasks.get_task(name), n, seed=3)
     assert succ.all()
 
 

@@ -1,5 +1,7 @@
 """MJX path: cross-checked against MuJoCo C on a short rollout (same keys, same actions), reset
-determinism, and jit + vmap + lax.scan end to end. Slow on CPU (MJX compiles for minutes)."""
+determinism, and jit + vmap + lax.scan end to end. MJX compiles for minutes on XLA CPU: CI runs one
+fast slice (one task, one env, a few steps, through the evaluator's jitted scan: one compile);
+the rest is slow."""
 
 import jax
 import numpy as np
@@ -7,7 +9,6 @@ import pytest
 
 from evla_jax.sim import cpu_env, env as sim_env, model as sim_model, tasks
 
-pytestmark = pytest.mark.slow
 N, STEPS, SIZE = 2, 30, 32
 COMPARE = 8  # control steps compared one to one (contacts make the two integrators drift apart later)
 
@@ -42,12 +43,14 @@ def rollouts():
                 q=np.asarray(qposes), c_q=np.stack(c_q), task=task)
 
 
+@pytest.mark.slow
 def test_reset_deterministic(rollouts):
     np.testing.assert_array_equal(rollouts["state"].data.qpos, rollouts["state2"].data.qpos)
     np.testing.assert_array_equal(rollouts["obs0"]["image"], rollouts["cobs0"]["image"])
     np.testing.assert_allclose(rollouts["obs0"]["proprio"], rollouts["cobs0"]["proprio"], atol=1e-6)
 
 
+@pytest.mark.slow
 def test_mjx_matches_mujoco_c(rollouts):
     info = sim_model.scene_info()
     # the arm follows the same commands: eef within 3 mm, fingers within 2 mm
@@ -60,6 +63,7 @@ def test_mjx_matches_mujoco_c(rollouts):
     assert (diff > 30).mean() < 0.02  # a few edge pixels may differ
 
 
+@pytest.mark.slow
 def test_mjx_gripper_grasps_and_lifts(rollouts):
     """MJX contacts really grasp: the expert lifts the block off the board in MJX as in C."""
     info = sim_model.scene_info()
@@ -69,6 +73,58 @@ def test_mjx_gripper_grasps_and_lifts(rollouts):
         assert (z.max(0) > info.rest_z["block"] + 0.03).all(), z.max(0)
 
 
+@pytest.mark.slow
 def test_step_outputs(rollouts):
     assert rollouts["imgs"].shape == (STEPS, N, SIZE, SIZE, 3) and rollouts["imgs"].dtype == np.uint8
     assert rollouts["props"].shape == (STEPS, N, 8)
+
+
+FAST_STEPS = 6
+
+
+def test_fast_mjx_scan_follows_mujoco_c():
+    """CI's slice: the MuJoCo C expert's first actions of one episode, replayed through the
+    evaluator's real-MJX scan (rollout.run_batch_mjx: reset, controller, 25 MJX substeps per step,
+    success, the ensembler), against the same actions on MuJoCo C. The policy is queried every
+    step (act_temporal) and hands the proprio it sees to the host, so MJX's states are compared
+    one to one: reset to 1e-6, then eef within 3 mm and fingers within 2 mm."""
+    import dataclasses
+
+    import jax.numpy as jnp
+
+    from evla_jax.actions.ensemblers import get_ensembler
+    from evla_jax.evaluation import control, policy as P, rollout
+
+    task = dataclasses.replace(tasks.get_task("real/pick_block_away"), max_steps=FAST_STEPS)
+    keys = jax.random.split(jax.random.key(4), 1)
+    acts, _, _ = P.record_expert_cpu(task, keys)  # "1 T 7", the expert closed loop on MuJoCo C
+    seen = {}
+
+    class Replay(P.ExpertPolicy):
+        def __init__(self):
+            super().__init__()
+            self.cache_key = ("fast-mjx-replay", self.chunk_len)
+
+        def batch_params(self, task, keys, backend):
+            pad = np.zeros((acts.shape[0], self.chunk_len, 7), np.float32)
+            return jnp.asarray(np.concatenate([acts, pad], 1))
+
+        def apply(self, params, obs, ctx):
+            jax.debug.callback(lambda t, p: seen.__setitem__(int(t), np.asarray(p)), ctx["t"], obs["proprio"])
+            return super().apply(params, obs, ctx)
+
+    res = rollout.run_batch_mjx(Replay(), [control.Group(get_ensembler("act_temporal"), 1)], task, 0, keys,
+                                render=False)
+    assert sorted(seen) == list(range(FAST_STEPS)) and res.length.tolist() == [FAST_STEPS]
+    assert res.queries.tolist() == [FAST_STEPS]
+    c = cpu_env.CpuEnv(task, 1, render=False, nthread=1)
+    ref = [c.reset(keys)["proprio"]]
+    for t in range(FAST_STEPS - 1):
+        ref.append(c.step(acts[:, t])[0]["proprio"])
+    c.close()
+    mjx_p, c_p = np.stack([seen[t] for t in range(FAST_STEPS)]), np.stack(ref)
+    np.testing.assert_allclose(mjx_p[0], c_p[0], atol=1e-6)
+    np.testing.assert_allclose(mjx_p[:, :, :3], c_p[:, :, :3], atol=3e-3)
+    np.testing.assert_allclose(mjx_p[:, :, 6:], c_p[:, :, 6:], atol=2e-3)
+    moved = np.abs(c_p[-1, :, :3] - c_p[0, :, :3]).max()
+    assert moved > 0.01, moved  # the arm really moved (well beyond the tolerance), so the check can fail
