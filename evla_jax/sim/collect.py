@@ -35,6 +35,12 @@ def to_libero_gripper(g):
 _to_abs = jax.jit(jax.vmap(kinematics.delta_to_absolute))
 
 
+def batch_key(seed: int, task_index: int, batch: int):
+    """The key of batch `batch` of task `task_index` (its index in collect's `tasks`); run_batch
+    splits it into the reset and expert keys."""
+    return jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), task_index), batch)
+
+
 def run_batch(env: cpu_env.CpuEnv, key, action_mode: str = "delta", record: bool = True):
     """Run one batch of expert episodes; returns (success [N], episodes: list of step dicts or None)."""
     k_reset, k_exp = jax.random.split(key)
@@ -155,7 +161,7 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
             if ti not in envs:
                 envs[ti] = cpu_env.CpuEnv(task, n, image_size=image_size, wrist=wrist, render=sink is not None,
                                           absolute=False, nthread=nthread)
-            key = jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), ti), b)
+            key = batch_key(seed, ti, b)
             succ, eps = run_batch(envs[ti], key, action_mode, record=sink is not None)
             take = min(n, episodes - tried[ti])
             ok[ti] += int(succ[:take].sum())
