@@ -4,6 +4,7 @@ the task, no policy trained on them can.
 
   python -m evla_jax.evaluation.labels --suite=real --episodes=16 --backend=cpu --out=FILE.json
       [--tasks=pick_block_away,open_drawer] [--num_envs=16] [--seed=0] [--name=evla_sim_real]
+      [--stats=dataset|task]
 
 Recording is collection's own code and keys: on the MuJoCo C path `sim.collect.run_batch` on the
 key `collect.batch_key(seed, task_index, batch)` (what `collect.collect` gives a sink); on MJX the
@@ -16,7 +17,8 @@ same reset (the batch's keys), in a fresh environment:
   clip         BOUNDS_Q99 normalize -> unnormalize of the env action (the q01/q99 clip only)
   taught_cont  what training teaches the continuous head, as the evaluator would execute it:
                stored -> the dataset's episode view (MemoryDataset reader: libero_gripper) ->
-               normalize with the statistics of these episodes -> unnormalize
+               normalize with the statistics of these episodes (by default of every task's
+               episodes together, one dataset as training has) -> unnormalize
   taught_bins  the same through the 256 action bins (bins.encode / decode), as AdaHorizon's
                discrete chunk is executed
 
@@ -148,11 +150,9 @@ def replay_mjx(task, key, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 # ----------------------------------------------------------------------------- what training teaches
 
-def taught_actions(episodes: Sequence[dict], name: str = "evla_sim_real") -> Dict[str, List[np.ndarray]]:
-    """Per variant (VARIANTS), the env actions "T 7" of each stored episode as the evaluator would
-    execute a perfect prediction of the training target. The episodes go through the training
-    data path (data.memory.MemoryDataset: check_episode, the spec's gripper transform, the
-    statistics of these episodes)."""
+def _memory_dataset(episodes: Sequence[dict], name: str):
+    """The episodes in the training data path (data.memory.MemoryDataset: check_episode, the
+    spec's gripper transform, statistics_of)."""
     from evla_jax.data.memory import MemoryDataset
 
     ds = MemoryDataset(name, image_size=_DUMMY_PX)
@@ -162,7 +162,21 @@ def taught_actions(episodes: Sequence[dict], name: str = "evla_sim_real") -> Dic
                         "action": ep["action"], "language_instruction": "labels"})
     if ds.spec.action_mode != "delta":
         raise ValueError(f"dataset {name!r} holds {ds.spec.action_mode} actions: labels replays delta actions")
-    st = ds.statistics().action
+    return ds
+
+
+def action_statistics(episodes: Sequence[dict], name: str = "evla_sim_real"):
+    """The action statistics (ArrayStats) training computes for a dataset of these episodes."""
+    return _memory_dataset(episodes, name).statistics().action
+
+
+def taught_actions(episodes: Sequence[dict], name: str = "evla_sim_real", stats=None) -> Dict[str, List[np.ndarray]]:
+    """Per variant (VARIANTS), the env actions "T 7" of each stored episode as the evaluator would
+    execute a perfect prediction of the training target. The episodes go through the training
+    data path (the MemoryDataset reader's episode view); `stats` (ArrayStats) normalizes them
+    (None: the statistics of these episodes). out["_stats"] is the statistics used."""
+    ds = _memory_dataset(episodes, name)
+    st = ds.statistics().action if stats is None else stats
     q01, q99, mask = st.q01, st.q99, st.mask
     reader = ds.reader()
     out = {v: [] for v in VARIANTS}
@@ -187,76 +201,103 @@ def _pad(seqs: Sequence[np.ndarray], T: int) -> np.ndarray:
     return out
 
 
-def measure_task(task, task_index: int, episodes: int, num_envs: int, seed: int, backend: str,
-                 name: str = "evla_sim_real") -> dict:
-    """Record `episodes` expert episodes of one task (collection's batches and keys), replay the
-    solved ones under every variant, and report success per variant."""
+def _check_backend(backend):
     if backend not in ("cpu", "mjx"):
         raise ValueError(f"backend {backend!r}: use 'cpu' (MuJoCo C) or 'mjx'")
-    record, replay = (record_cpu, replay_cpu) if backend == "cpu" else (record_mjx, replay_mjx)
+
+
+def record_task(task, task_index: int, episodes: int, num_envs: int, seed: int, backend: str) -> dict:
+    """`episodes` expert episodes of one task in collection's batches and keys. Returns
+    {"batches": [(key, episodes, kept indices)], "kept": solved episodes, "expert": counts}."""
+    _check_backend(backend)
+    record = record_cpu if backend == "cpu" else record_mjx
     n = min(num_envs, episodes)
-    batches = []
-    tried = ok = 0
+    batches, tried = [], 0
     for b in range(-(-episodes // n)):
         key = collect.batch_key(seed, task_index, b)
         succ, eps = record(task, n, key)
         take = min(n, episodes - tried)
         tried += take
-        keep = [i for i in range(take) if succ[i]]
-        ok += len(keep)
-        batches.append((key, succ, eps, keep))
-    kept = [eps[i] for _, _, eps, keep in batches for i in keep]
-    res = {"task": task.name, "expert": {"success": ok, "episodes": tried}, "kept": len(kept)}
+        batches.append((key, eps, [i for i in range(take) if succ[i]]))
+    kept = [eps[i] for _, eps, keep in batches for i in keep]
+    return {"task": task, "n": n, "batches": batches, "kept": kept,
+            "expert": {"success": len(kept), "episodes": tried}}
+
+
+def replay_task(rec: dict, backend: str, name: str = "evla_sim_real", stats=None) -> dict:
+    """Replay a record_task's solved episodes under every variant; success per variant."""
+    _check_backend(backend)
+    replay = replay_cpu if backend == "cpu" else replay_mjx
+    task, n, kept = rec["task"], rec["n"], rec["kept"]
+    res = {"task": task.name, "expert": rec["expert"], "kept": len(kept), "variants": {}}
     if not kept:
-        res["variants"] = {}
         return res
-    taught = taught_actions(kept, name)
+    taught = taught_actions(kept, name, stats)
     st = taught.pop("_stats")
     allv = np.concatenate([from_libero_gripper(e["action"]) for e in kept])
     res["q01"], res["q99"] = [float(x) for x in st.q01], [float(x) for x in st.q99]
     clipped = ((allv < st.q01) | (allv > st.q99)) & st.mask
     res["clipped_share"] = [float(x) for x in clipped.mean(0)]
-    res["variants"] = {}
     res["max_change"] = {}
     state_err = 0.0
     for v in VARIANTS:
-        succ_v, j = 0, 0
-        for key, succ, eps, keep in batches:
+        succ_v, j, failed = 0, 0, []
+        for bi, (key, eps, keep) in enumerate(rec["batches"]):
             if not keep:
                 continue
-            T = task.max_steps
             acts = [np.zeros((0, 7), np.float32)] * n
             for i in keep:
                 acts[i] = taught[v][j]
                 j += 1
-            s, props = replay(task, key, _pad(acts, T))
+            s, props = replay(task, key, _pad(acts, task.max_steps))
             succ_v += int(s[keep].sum())
+            failed += [[bi, int(i)] for i in keep if not s[i]]
             if v == "raw":
                 for i in keep:
-                    rec = eps[i]["state"]
-                    state_err = max(state_err, float(np.abs(props[i, :len(rec)] - rec).max()))
-        res["variants"][v] = {"success": succ_v, "episodes": len(kept), "rate": succ_v / len(kept)}
+                    r = eps[i]["state"]
+                    state_err = max(state_err, float(np.abs(props[i, :len(r)] - r).max()))
+        res["variants"][v] = {"success": succ_v, "episodes": len(kept), "rate": succ_v / len(kept),
+                              "failed": failed}  # [batch, env] of the episodes the variant lost
         ch = np.concatenate([np.abs(a - r) for a, r in zip(taught[v], taught["raw"])])
         res["max_change"][v] = [float(x) for x in ch.max(0)]
     res["raw_state_max_err"] = state_err
     return res
 
 
+def measure_task(task, task_index: int, episodes: int, num_envs: int, seed: int, backend: str,
+                 name: str = "evla_sim_real", stats=None) -> dict:
+    """record_task + replay_task for one task (statistics of its own episodes unless `stats`)."""
+    return replay_task(record_task(task, task_index, episodes, num_envs, seed, backend), backend, name, stats)
+
+
 def measure(suite: str, episodes: int, backend: str = "cpu", num_envs: int = 16, seed: int = 0,
-            tasks: Sequence[str] | None = None, name: str | None = None, log=print) -> dict:
-    """measure_task for every task of the suite (or of `tasks`, indexed as collect indexes them)."""
+            tasks: Sequence[str] | None = None, name: str | None = None, stats: str = "dataset",
+            log=print) -> dict:
+    """Every task of the suite (or of `tasks`, indexed as collect indexes them). stats="dataset"
+    normalizes with the statistics of ALL the tasks' solved episodes together (one dataset, as
+    training does); "task" with each task's own."""
+    if stats not in ("dataset", "task"):
+        raise ValueError(f"stats={stats!r}: use 'dataset' (as training) or 'task'")
     all_tasks = sim_tasks.suite(suite)
     if tasks:
         all_tasks = tuple(sim_tasks.get_task(f"{suite}/{t}") for t in tasks)
     name = name or f"evla_sim_{suite}"
-    out = {"suite": suite, "backend": backend, "episodes_per_task": episodes, "seed": seed,
+    out = {"suite": suite, "backend": backend, "episodes_per_task": episodes, "seed": seed, "stats": stats,
            "num_envs": num_envs, "jax_backend": jax.default_backend(), "tasks": {}}
     t0 = time.monotonic()
-    for ti, task in enumerate(all_tasks):
+    recs = [record_task(task, ti, episodes, num_envs, seed, backend) for ti, task in enumerate(all_tasks)]
+    shared = None
+    if stats == "dataset":
+        every = [e for r in recs for e in r["kept"]]
+        shared = action_statistics(every, name) if every else None
+        if shared is not None:
+            out["dataset_q01"] = [float(x) for x in shared.q01]
+            out["dataset_q99"] = [float(x) for x in shared.q99]
+    for rec in recs:
         t1 = time.monotonic()
-        r = measure_task(task, ti, episodes, num_envs, seed, backend, name)
+        r = replay_task(rec, backend, name, shared)
         r["seconds"] = round(time.monotonic() - t1, 1)
-        out["tasks"][task.name] = r
+        out["tasks"][rec["task"].name] = r
         if log:
             log(format_row(r))
     out["seconds"] = round(time.monotonic() - t0, 1)
@@ -291,12 +332,14 @@ def main(argv=None):
     ap.add_argument("--num_envs", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0, help="collection seed (collect.batch_key)")
     ap.add_argument("--name", default="", help="dataset name whose spec applies (default evla_sim_<suite>)")
+    ap.add_argument("--stats", default="dataset", choices=("dataset", "task"),
+                    help="normalize with the statistics of all tasks together (as training) or per task")
     ap.add_argument("--out", default="", help="write the report to this JSON file")
     args = ap.parse_args(argv)
     if args.episodes < 1 or args.num_envs < 1:
         ap.error(f"--episodes={args.episodes}, --num_envs={args.num_envs}: both must be >= 1")
     rep = measure(args.suite, args.episodes, args.backend, args.num_envs, args.seed,
-                  [t for t in args.tasks.split(",") if t] or None, args.name or None)
+                  [t for t in args.tasks.split(",") if t] or None, args.name or None, args.stats)
     print(markdown(rep))
     if args.out:
         os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
