@@ -145,7 +145,6 @@ def test_every_batch_gets_its_own_augmentation_key_and_resume_continues_the_stre
     assert next(other)[1] != seq[0][1]  # the key depends on the seed too
 
 
-@pytest.mark.slow
 def test_trainer_resume_restores_the_sources_position(tmp_path):
     """trainer.run hands the checkpoint's data position to a source it did not build."""
     from tests.training.configs_for_tests import debug_config
