@@ -150,6 +150,15 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
         def make_iterator(resume_from):
             return make_memory_dataset([(memory[n], w) for n, w in names], statistics=stats,
                                        resume_from=resume_from, **loader_kw)
+    elif kind == "rlds" and any(str(n).startswith("lerobot:") for n, _ in names):
+        from evla_jax.data.mixture import Mixture  # RLDS names and "lerobot:/path" entries side by side
+
+        mix = Mixture(names, config.data.data_dir, config.data.get("lerobot"))
+        ensure_sim_dataset(config, log)
+        names, stats = mix.names, mix.statistics()
+
+        def make_iterator(resume_from):
+            return mix.make_dataset(statistics=stats, resume_from=resume_from, **loader_kw)
     elif kind == "rlds":
         from evla_jax.data import load_or_compute_statistics, make_dataset
 
