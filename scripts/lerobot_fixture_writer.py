@@ -120,13 +120,16 @@ def compare_export(root: str, path: str) -> None:
 
     with open(path) as f:
         rec = json.load(f)
-    src = LeRobotSource(root)
+    src = LeRobotSource(root, wrist=len(rec["cameras"]) > 1)
     worst = 0.0
-    rows = [r for e in range(src.num_episodes) for r in src.read_episode(e, decode=True)]
+    rows = []
+    for e in range(src.num_episodes):
+        d = src.load(e)
+        rows += [{k: v[t] for k, v in d.items()} for t in range(len(d["timestamp"]))]
     if len(rows) != rec["num_frames"]:
         raise SystemExit(f"LeRobot read {rec['num_frames']} frames, ours {len(rows)}")
     for ours, theirs in zip(rows, rec["frames"]):
-        for key in ("action", "observation.state"):
+        for key in ("action", "observation.state"):  # the columns our spec reads
             if key in theirs and not np.array_equal(np.float32(theirs[key]), ours[key]):
                 raise SystemExit(f"frame {theirs['index']}: {key} differs: {theirs[key]} vs {ours[key]}")
         for cam in rec["cameras"]:

@@ -41,9 +41,10 @@ if [ "$stage" = fixtures ] || [ "$stage" = all ]; then
   # Our exporter (this repo's env), then LeRobot's reader on its output.
   tmp="$(mktemp -d)"
   PYTHONPATH="$here" python -c "
-from evla_jax.data.testing import write_tiny_rlds_for_export
-write_tiny_rlds_for_export('$tmp/rlds')"
-  PYTHONPATH="$here" python -m evla_jax.data.export_lerobot --rlds="$tmp/rlds" --out="$tmp/exported"
+from evla_jax.data.testing import make_fake_libero
+make_fake_libero('$tmp/rlds', name='evla_sim_export', episodes=2, steps=10, image_size=32)"
+  PYTHONPATH="$here" python -m evla_jax.data.export_lerobot --rlds="$tmp/rlds/evla_sim_export/1.0.0" \
+      --out="$tmp/exported"
   HF_HUB_OFFLINE=1 HF_LEROBOT_HOME="$VENV_ROOT/lerobot-home" \
     "$V6/bin/python" "$here/scripts/lerobot_fixture_writer.py" record --root="$tmp/exported" \
       --record="$out/exported_read_by_lerobot.json"

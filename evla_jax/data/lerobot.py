@@ -284,7 +284,7 @@ class LeRobotSource:
             raise FileNotFoundError(f"{self.root}: episode {e}'s video of {camera} is missing ({path}); "
                                     f"re-download or re-encode the dataset's videos")
         query = start + np.asarray(timestamps, np.float64)
-        times, frames = decode_segment(path, float(query.min()), float(query.max()))
+        times, frames, ended = decode_segment(path, float(query.min()), float(query.max()))
         if not frames:
             raise ValueError(f"{self.root}: episode {e} frame 0: no frame of {camera} decodes from {path} "
                              f"at {query.min():.4f}..{query.max():.4f} s")
@@ -294,10 +294,12 @@ class LeRobotSource:
         bad = np.flatnonzero(off >= self.tolerance_s)
         if bad.size:
             i = int(bad[0])
+            where = (f"the video ends at {times.max():.6f} s" if ended and query[i] > times.max()
+                     else f"nearest frame at {times[near[i]]:.6f} s")
             raise ValueError(f"{self.root}: episode {e} frame {i}: no {camera} frame within tolerance_s="
                              f"{self.tolerance_s:g} s of its timestamp ({query[i] - start:.6f} s, {query[i]:.6f} s "
-                             f"in {os.path.basename(path)}; nearest frame at {times[near[i]]:.6f} s, the video "
-                             f"covers {times.min():.4f}..{times.max():.4f} s): a missing or shifted frame")
+                             f"in {os.path.basename(path)}; {where}): a missing or shifted frame. Re-encode "
+                             f"the episode's video, or fix its timestamps / from_timestamp in meta/episodes")
         out = np.stack([frames[j] for j in near])
         want = self.image_shape(camera == self.spec.wrist_key and camera != self.spec.image_key)
         if out.shape[1:] != want:
@@ -358,10 +360,11 @@ class LeRobotSource:
 
 def decode_segment(path: str, first_s: float, last_s: float):
     """PyAV: seek to the keyframe at or before first_s, decode until a frame at or after last_s.
-    Returns (times in seconds, "H W 3" uint8 frames) of every decoded frame."""
+    Returns (times in seconds, "H W 3" uint8 frames) of every decoded frame, and whether decoding
+    ran to the end of the video before reaching last_s."""
     import av
 
-    times, frames = [], []
+    times, frames, ended = [], [], True
     with av.open(path) as container:
         stream = container.streams.video[0]
         container.seek(max(0, int(round(first_s / stream.time_base)) - 1), backward=True, any_frame=False,
@@ -373,8 +376,9 @@ def decode_segment(path: str, first_s: float, last_s: float):
             times.append(t)
             frames.append(frame.to_ndarray(format="rgb24"))
             if t >= last_s:
+                ended = False
                 break
-    return times, frames
+    return times, frames, ended
 
 
 def spec_fields(spec: DatasetSpec) -> dict:
