@@ -84,10 +84,21 @@ def test_every_frame_matches_lerobots_reader(version):
 def test_statistics_match_lerobots_stats_json(version):
     src = LeRobotSource(os.path.join(HERE, version))
     st = statistics_of(src, progress=False)
-    with open(os.path.join(HERE, version, "meta", "stats.json")) as f:
-        theirs = json.load(f)
-    if "action" not in theirs:  # v2.1 keeps per-episode stats only (meta/episodes_stats.jsonl)
-        pytest.skip("no aggregated stats.json")
+    if version == "v30":
+        with open(os.path.join(HERE, version, "meta", "stats.json")) as f:
+            theirs = json.load(f)
+    else:  # v2.1 keeps per-episode stats (meta/episodes_stats.jsonl): pool them
+        with open(os.path.join(HERE, version, "meta", "episodes_stats.jsonl")) as f:
+            eps = [json.loads(line)["stats"] for line in f if line.strip()]
+        theirs = {}
+        for key in ("action", "observation.state"):
+            n = np.array([e[key]["count"][0] for e in eps], np.float64)[:, None]
+            mean = np.array([e[key]["mean"] for e in eps])
+            var = np.array([e[key]["std"] for e in eps]) ** 2
+            pooled = (n * mean).sum(0) / n.sum()
+            theirs[key] = {"mean": pooled, "min": np.min([e[key]["min"] for e in eps], 0),
+                           "max": np.max([e[key]["max"] for e in eps], 0),
+                           "std": np.sqrt((n * (var + (mean - pooled) ** 2)).sum(0) / n.sum())}
     for key in ("mean", "std", "min", "max"):
         np.testing.assert_allclose(getattr(st.action, key), theirs["action"][key], rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(st.proprio.mean[:7], theirs["observation.state"]["mean"], rtol=1e-5, atol=1e-5)
