@@ -10,6 +10,10 @@ Rows (batch 8, K=8, 224 px by default):
                          tokenize, copy to device)
   loader+transform+aug   + the SPEC's augmentation in JAX on the device (0.9-area crop, colour)
   augment only           the jitted augmentation of one batch already on the device
+  lerobot loader         the same episodes exported as a LeRobotDataset (v3.0, AV1 video;
+                         evla_jax.data.export_lerobot) through the LeRobot source (data/lerobot.py:
+                         parquet + PyAV decode of each episode's video, resize): compare with `loader`
+  lerobot loader+transform  + PolicyTransform.train_batch without augmentation
 Without --data_dir a LIBERO-layout dataset is written first (256 px JPEG primary + wrist images
 with texture, so that JPEGs are about LIBERO's size). Prints a table and appends a record (card,
 command, date, numbers) to benchmarks/results/data_<platform>.json. Measures only; asserts nothing.
@@ -41,6 +45,8 @@ def parse_args(argv=None):
     p.add_argument("--shuffle_buffer", type=int, default=2000)
     p.add_argument("--batches", type=int, default=40, help="timed batches per case")
     p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--no-lerobot", dest="lerobot", action="store_false",
+                   help="skip the LeRobot rows (they export the dataset as a LeRobotDataset first)")
     p.add_argument("--out", default=None)
     p.add_argument("--no-write", action="store_true")
     a = p.parse_args(argv)
@@ -128,6 +134,34 @@ def main(argv=None):
 
         timed(case, step)
         it.close()
+    if a.lerobot:
+        from evla_jax.data.export_lerobot import export
+        from evla_jax.data.mixture import make_lerobot_dataset
+        from evla_jax.data.rlds import resolve_path
+        from evla_jax.data.datasets import get_spec
+
+        lr_dir = tempfile.TemporaryDirectory(prefix="evla_data_bench_lerobot_")
+        t0 = time.perf_counter()
+        root = export(resolve_path(data_dir, get_spec(a.dataset)), os.path.join(lr_dir.name, a.dataset))
+        print(f"exported as a LeRobotDataset in {time.perf_counter() - t0:.1f} s")
+
+        def lerobot_loader():
+            return make_lerobot_dataset(root, batch_size=a.batch, chunk=a.chunk, seed=0, image_size=a.image_size,
+                                        shuffle_buffer=a.shuffle_buffer, wrist=a.wrist)
+
+        it = lerobot_loader()
+        timed("lerobot loader", lambda: next(it))
+        it.close()
+        it, tr = lerobot_loader(), transform(False)
+        rng = [jax.random.key(0)]
+
+        def lr_step():
+            rng[0], k = jax.random.split(rng[0])
+            jax.block_until_ready(tr.train_batch(next(it), k))
+
+        timed("lerobot loader+transform", lr_step)
+        it.close()
+        lr_dir.cleanup()
     batch = jax.device_put(next(loader())["image"])
     f = jax.jit(A.augment)
     timed("augment only", lambda: jax.block_until_ready(f(batch, jax.random.key(1))))
@@ -135,11 +169,11 @@ def main(argv=None):
     print(f"\ndata pipeline on {a.platform} ({card}), {os.cpu_count()} host cores, batch {a.batch}, "
           f"K={a.chunk}, {a.image_size} px, wrist={a.wrist}, {a.batches} batches, jax {jax.__version__}, "
           f"load average {os.getloadavg()[0]:.1f}\n")
-    hdr = f"{'case':24s} {'batches/s':>10s} {'ms/batch':>10s} {'frames/s':>10s}"
+    hdr = f"{'case':26s} {'batches/s':>10s} {'ms/batch':>10s} {'frames/s':>10s}"
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
-        print(f"{r['case']:24s} {r['batches_per_s']:10.2f} {r['ms_per_batch']:10.1f} {r['frames_per_s']:10.1f}")
+        print(f"{r['case']:26s} {r['batches_per_s']:10.2f} {r['ms_per_batch']:10.1f} {r['frames_per_s']:10.1f}")
     if tmp is not None:
         tmp.cleanup()
     if a.no_write:
