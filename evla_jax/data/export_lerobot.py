@@ -17,6 +17,7 @@ Output (what lerobot 0.6's reader reads; scripts/make_lerobot_fixtures.sh checks
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import fractions
 import json
 import os
@@ -45,10 +46,7 @@ def open_rlds(path: str, name: Optional[str] = None):
         version, name_dir = None, path
     spec = get_spec(name or os.path.basename(name_dir))
     if version:
-        import dataclasses
-
         spec = dataclasses.replace(spec, version=version)
-    features = None
     ds = RLDSDataset(spec, os.path.dirname(name_dir))
     obs = ds.builder.info.features["steps"]["observation"]
     features = {k: tuple(obs[k].shape) for k in obs.keys()}

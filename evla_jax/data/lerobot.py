@@ -181,9 +181,8 @@ class LeRobotSource:
             raise FileNotFoundError(f"LeRobot v3.0 dataset {self.root} has no meta/episodes/**/*.parquet")
         rows = []
         for path in files:
-            table = self._pq.read_table(path)
-            cols = [c for c in table.column_names if not c.startswith("stats/")]
-            rows += table.select(cols).to_pylist()
+            cols = [c for c in self._pq.read_schema(path).names if not c.startswith("stats/")]
+            rows += self._pq.read_table(path, columns=cols).to_pylist()  # not LeRobot's per-episode stats
         return sorted(rows, key=lambda e: int(e["episode_index"]))
 
     def _tasks(self) -> Dict[int, str]:

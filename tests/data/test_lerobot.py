@@ -219,7 +219,8 @@ def test_frame_off_tolerance_and_missing_frame(copy):
     root = copy("v30")
     path = os.path.join(root, "meta", "episodes", "chunk-000", "file-000.parquet")
     _rewrite(path, "videos/observation.images.front/from_timestamp", lambda x: x + np.array([0.0, 0.03]))
-    with pytest.raises(ValueError, match=r"episode 1 frame 0: no observation.images.front frame within tolerance_s=0.0001"):
+    with pytest.raises(ValueError,
+                       match=r"episode 1 frame 0: no observation.images.front frame within tolerance_s=0.0001"):
         LeRobotSource(root).episode(1, chunk=2)
     _rewrite(path, "videos/observation.images.front/from_timestamp", lambda x: np.array([0.0, 1.5]))
     with pytest.raises(ValueError, match=r"episode 1 frame 5: .*; the video ends at 1.900000 s"):
