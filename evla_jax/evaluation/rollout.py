@@ -60,7 +60,9 @@ def episode_keys(seed: int, suite: str, task_index: int, episodes) -> jax.Array:
 @dataclasses.dataclass
 class BatchResult:
     """Per env: success "N" bool, length "N" (actions executed), queries "N"; per step:
-    query "T N", horizon "T N", mad "T N K"; frames "T+1 V H W 3" of the `video_rows` envs (or None)."""
+    query "T N", horizon "T N", mad "T N K"; frames "T+1 V H W 3" of the `video_rows` envs (or None);
+    idle "N" active ticks with no new target, for groups with a modelled latency (None otherwise;
+    with one, length counts active ticks, holds included: control.py)."""
 
     success: np.ndarray
     length: np.ndarray
@@ -69,6 +71,12 @@ class BatchResult:
     horizon: np.ndarray
     mad: np.ndarray
     frames: np.ndarray | None = None
+    idle: np.ndarray | None = None
+
+
+def _idle(cs):
+    idle = control.idle_ticks(cs)
+    return None if idle is None else np.asarray(idle)
 
 
 def _ctx(n: int, task_id: int, t):
@@ -142,7 +150,7 @@ def run_batch_cpu(policy, groups: Sequence[control.Group], task: sim_tasks.Task,
         stack = lambda k: np.stack([lg[k] for lg in logs])
         return BatchResult(success=env.success.copy(), length=np.asarray(cs.steps), queries=np.asarray(cs.queries),
                            query=stack("query"), horizon=stack("horizon"), mad=stack("mad"),
-                           frames=np.stack(frames) if frames else None)
+                           frames=np.stack(frames) if frames else None, idle=_idle(cs))
     finally:
         env.close()
 
@@ -173,7 +181,7 @@ def _mjx_program(policy, groups, task, cfg, video_rows: tuple, mjx_env):
         cs = control.mark_done(cs, state.done)
         if video_rows:
             frames = jnp.concatenate([frames, obs["image"][rows][None]])
-        return state.success, cs.steps, cs.queries, logs, frames
+        return state.success, cs.steps, cs.queries, logs, frames, control.idle_ticks(cs)
 
     _MJX_PROGRAMS[key] = (policy, jax.jit(run))
     return _MJX_PROGRAMS[key][1]
@@ -198,11 +206,12 @@ def run_batch_mjx(policy, groups: Sequence[control.Group], task: sim_tasks.Task,
     params = policy.batch_params(task, keys, "mjx")
     cs = control.init_control(groups, policy.chunk_len, policy.action_dim)
     run = _mjx_program(policy, groups, task, cfg, video_rows, mjx_env)
-    success, steps, queries, logs, frames = jax.device_get(run(params, keys, cs, jnp.int32(task_id)))
+    success, steps, queries, logs, frames, idle = jax.device_get(run(params, keys, cs, jnp.int32(task_id)))
     T = int(max(1, steps.max()))  # drop the lockstep tail after the last episode ended
     return BatchResult(success=np.asarray(success), length=np.asarray(steps), queries=np.asarray(queries),
                        query=logs["query"][:T], horizon=logs["horizon"][:T], mad=logs["mad"][:T],
-                       frames=None if frames is None else np.asarray(frames)[:T + 1])
+                       frames=None if frames is None else np.asarray(frames)[:T + 1],
+                       idle=None if idle is None else np.asarray(idle))
 
 
 def default_backend() -> str:
