@@ -7,11 +7,15 @@
         --calibration=calibration.json --policy=exports/arm --instruction "pick up the ball ..."
     python deploy/run_arm.py --robot=serial ... --dry-run      # no port opened, pulses printed
     python deploy/run_arm.py ... --policy=ws://gpu-box:8765 --token-file=token.txt
+    python deploy/run_arm.py --async --policy-delay-ms=200     # asynchronous inference (the sim's
+                                                               # lookahead expert, slowed to 200 ms)
 
 --policy: an exported folder (python -m evla_jax.export), ws://HOST:PORT (deploy/serve_policy.py),
 'expert' (the simulator's scripted expert) or 'auto' (default: $EVLA_POLICY or exports/default if
 it exists, else the expert on the simulated arm). Press q, space or Esc (or send SIGINT/SIGTERM)
-to stop: the arm holds, then its servos are relaxed. Exit status 0 when the episode ended
+to stop: the arm holds, then its servos are relaxed. --async runs the policy in a thread while
+the arm executes its queue (deploy/async_controller.py; --async=sync is the stop-and-go
+baseline through the same loop) and reports the ticks without a new target and the duration. Exit status 0 when the episode ended
 normally, 1 on a fault (camera lost, serial link lost, IK failing).
 """
 
@@ -49,7 +53,33 @@ def parse_args(argv=None):
     p.add_argument("--dry-run", action="store_true", help="serial: open no port, print the pulses")
     p.add_argument("--report", default=None, help="write the episode report as JSON here")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--async", dest="asynchronous", nargs="?", const="async", default=None, choices=("async", "sync"),
+                   help="asynchronous inference (=sync: the same loop asking only when the queue is empty)")
+    p.add_argument("--sim-image-size", type=int, default=128,
+                   help="camera frame size of the simulated arm when the policy takes no images (the expert)")
+    p.add_argument("--policy-delay-ms", type=float, default=0.0,
+                   help="make every policy call take at least this long (a slow GPU or link stand-in)")
     return p.parse_args(argv)
+
+
+def async_options(a, robot, policy, cfg, held: dict):
+    """--async / --policy-delay-ms: the lookahead expert instead of the one-step expert (async
+    needs chunks), the slowed policy, the async loop's config (always real time: a latency is
+    counted in control ticks)."""
+    from deploy.async_controller import AsyncLoopConfig
+    from deploy.lookahead import LookaheadExpert, SlowPolicy
+    from deploy.policy import ExpertPolicy
+
+    if a.asynchronous and isinstance(policy, ExpertPolicy):
+        policy.close()
+        policy = held["policy"] = LookaheadExpert(robot)
+    if a.policy_delay_ms < 0:
+        raise SystemExit(f"--policy-delay-ms={a.policy_delay_ms}: use a delay >= 0 ms")
+    if a.policy_delay_ms > 0:
+        policy = held["policy"] = SlowPolicy(policy, a.policy_delay_ms / 1e3)
+    if a.asynchronous:
+        cfg = AsyncLoopConfig(**{**vars(cfg), "realtime": True}, sync=a.asynchronous == "sync")
+    return policy, cfg
 
 
 def build(a, held: dict, log=print):
@@ -79,7 +109,7 @@ def build(a, held: dict, log=print):
         warm = np.zeros((policy.input_size, policy.input_size, 3), np.uint8)
         policy.infer(warm, "warm up", np.zeros(8, np.float32))  # compiles; reset() at the start clears it
     if a.robot == "sim":
-        robot = SimArm(a.task, image_size=policy.input_size if policy else 128, seed=a.seed)
+        robot = SimArm(a.task, image_size=policy.input_size if policy else a.sim_image_size, seed=a.seed)
         if a.dry_run:
             log("--dry-run has no effect on the simulated arm")
     elif a.dry_run:
@@ -99,6 +129,8 @@ def build(a, held: dict, log=print):
     max_steps = a.max_steps or getattr(robot, "max_steps", 600)
     cfg = LoopConfig(hz=a.hz, realtime=a.realtime or a.robot == "serial", max_steps=max_steps,
                      camera_max_age_s=a.camera_max_age, print_every=0 if a.quiet else 10)
+    if a.asynchronous or a.policy_delay_ms:
+        policy, cfg = async_options(a, robot, policy, cfg, held)
     return robot, camera, policy, IKSolver(backend=a.ik), instruction, cfg
 
 
@@ -123,7 +155,10 @@ def main(argv=None) -> int:
             def should_stop():
                 return stop["flag"] or any(k in STOP_KEYS for k in keys.poll())
 
-            report = ControlLoop(robot, camera, policy, ik, instruction, cfg, stop=should_stop).run()
+            loop = ControlLoop
+            if a.asynchronous:
+                from deploy.async_controller import AsyncControlLoop as loop
+            report = loop(robot, camera, policy, ik, instruction, cfg, stop=should_stop).run()
         print(report.summary())
         if report.success is not None:
             print(f"success: {report.success}")

@@ -227,6 +227,14 @@ def pop(q: AsyncQueue, active, absolute: bool = False, gripper_dim: int | None =
     return q, action, fresh
 
 
+def clear(q: AsyncQueue, mask) -> AsyncQueue:
+    """Drop the queue and forget the request in flight for the envs of `mask` (the camera went
+    stale, IK refused a target): the next tick holds and asks again. Counters are kept."""
+    mask = jnp.asarray(mask, bool)
+    return dataclasses.replace(q, qlen=jnp.where(mask, 0, q.qlen), qpos=jnp.where(mask, 0, q.qpos),
+                               pending=q.pending & ~mask)
+
+
 def reset(q: AsyncQueue, mask) -> AsyncQueue:
     """New episodes in the envs of `mask`: empty queue, nothing in flight, counters zero
     (settings kept)."""

@@ -113,6 +113,7 @@ def test_group_latency_validation():
         control.Group(ens, 2, asynchronous=True)
 
 
+@pytest.mark.slow  # ~25 s on 2 busy cores, mostly compiling
 def test_rollout_reports_holds_and_latency_zero_replays_the_expert():
     import dataclasses
 
