@@ -18,9 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from evla_jax.training import param_init
+from evla_jax.training import console, param_init
 from evla_jax.training import sharding as shd
-from evla_jax.training.checkpoints import Checkpointer, StopSignal, abstract_with_shardings
+from evla_jax.training.checkpoints import Checkpointer, abstract_with_shardings
 from evla_jax.training.loss import LossConfig
 from evla_jax.training.optimizer import OptimizerConfig, make_optimizer
 from evla_jax.training.state import TrainState, make_train_step
@@ -149,37 +149,62 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
 
     history = []
     start = int(state.step)
-    bar = tqdm(total=total_micro, initial=start, disable=not progress, dynamic_ncols=True,
-               desc=config.name)
-    t0, n0 = time.perf_counter(), start
-    metrics = None
     micro = start  # counted on the host: reading state.step would wait for every step to finish,
     # so the next batch could not be prepared while the device runs the current one
-    with StopSignal() as stop:
+    if start >= total_micro:
+        log(f"training already complete: micro-step {start} of {total_micro} in {ckpt.directory}")
+    # --- the terminal side (training/console.py): Ctrl-C, the compile message, and metrics read
+    # only once their step is done, so a log step never waits for the device.
+    bar = None
+    clock = {"t": 0.0, "n": start}
+
+    def on_done(step: int, m, now: float):
+        bar.update(step - bar.n)
+        if m is None:
+            return
+        sps = (step - clock["n"]) * config.train.batch_size / max(now - clock["t"], 1e-9)
+        clock["t"], clock["n"] = now, step
+        row = {"step": step, **{k: float(v) for k, v in m.items()}, "samples_per_s": sps}
+        history.append(row)
+        bar.set_postfix(loss=f"{row['loss']:.3f}", ce=f"{row['ce']:.3f}", l1=f"{row['l1']:.3f}",
+                        acc=f"{row['token_accuracy']:.2f}", sps=f"{sps:.1f}")
+
+    inflight = console.InFlight(on_done)
+    with console.CtrlC(ckpt.directory) as stop:
         while micro < total_micro:
             obs, targets = next(source)
             obs, targets = shd.shard_batch((obs, targets), mesh)
-            state, metrics = built.step_fn(state, obs, targets)
+            if bar is None:  # the first call traces and compiles; the ETA starts after it
+                log("compiling the train step...")
+                t_compile = time.perf_counter()
+                state, metrics = console.first_call(built.step_fn, (state, obs, targets), stop)
+                log(f"compiled in {time.perf_counter() - t_compile:.0f} s")
+                bar = tqdm(total=total_micro, initial=start, disable=not progress, dynamic_ncols=True,
+                           desc=config.name)
+                clock["t"] = time.perf_counter()
+            else:
+                state, metrics = built.step_fn(state, obs, targets)
             micro += 1
-            if micro % max(config.train.log_every, 1) == 0 or micro == total_micro:
-                m = jax.device_get(metrics)
-                dt = time.perf_counter() - t0
-                sps = (micro - n0) * config.train.batch_size / max(dt, 1e-9)
-                t0, n0 = time.perf_counter(), micro
-                row = {"step": micro, **{k: float(v) for k, v in m.items()}, "samples_per_s": sps}
-                history.append(row)
-                bar.set_postfix(loss=f"{row['loss']:.3f}", ce=f"{row['ce']:.3f}",
-                                l1=f"{row['l1']:.3f}", acc=f"{row['token_accuracy']:.2f}",
-                                sps=f"{sps:.1f}")
-            bar.update(1)
+            inflight.push(micro, metrics, log=micro % max(config.train.log_every, 1) == 0
+                          or micro == total_micro)
             if micro % (config.train.save_every * accum) == 0 or micro == total_micro or stop.stop:
                 ckpt.save(micro, state, config=json.loads(config.to_json_best_effort()),
                           dataset_statistics=statistics, data_position=source.state(), force=True)
             if stop.stop:
-                log(f"stopped by signal at micro-step {micro}; checkpoint saved")
                 break
-    bar.close()
-    ckpt.close()
+        inflight.flush()
+        if bar is not None:
+            bar.close()
+        ckpt.close()  # waits for the last save (a second Ctrl-C meanwhile exits at once)
+    if stop.interrupted:
+        raise console.TrainingInterrupted(
+            f"interrupted at micro-step {micro} of {total_micro}: checkpoint saved in {ckpt.directory}; "
+            f"run the same command to resume")
+    if stop.stop:
+        log(f"stopped by SIGTERM at micro-step {micro}; checkpoint saved in {ckpt.directory}")
+    elif history and micro == total_micro and micro > start and jax.process_index() == 0:
+        console.write_summary(config.workdir, history[-1], total_micro)
+    # --- end of the terminal side
     if int(state.step) != micro:  # the step function advances state.step by exactly one
         raise RuntimeError(f"host step counter {micro} != state.step {int(state.step)}")
     return {"history": history, "state": state, "built": built}
