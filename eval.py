@@ -1,9 +1,9 @@
 """Evaluate a trained policy in the arm's twin (or in LIBERO), sweeping ensemblers and thresholds.
 
-  python eval.py --config=configs/sim.py --checkpoint=runs/sim \
+  python eval.py --config=configs/sim.py --checkpoint=runs/sim_cpu \
       --ensemblers=cont,ar,adahorizon,act_temporal,cogact,hybridvla \
       --thresholds=0.01,0.02,0.03,0.05,0.08 --episodes_per_task=100 --seeds=7 --num_envs=256
-  python eval.py --checkpoint=runs/sim --suites=generalization        # paper Table III's five suites
+  python eval.py --checkpoint=runs/sim_cpu --suites=generalization        # paper Table III's five suites
   python eval.py --policy=expert --episodes_per_task=10               # the scripted expert (sanity)
   python eval.py --benchmark=libero --checkpoint=runs/libero_spatial --libero_suites=libero_spatial
 
@@ -20,11 +20,15 @@ from __future__ import annotations
 import os
 import sys
 
-os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from absl import app, flags
-from ml_collections import config_flags
+from evla_jax import cli  # noqa: E402  (first: quiets the imports below)
+
+cli.quiet()
+cli.check_config_flag()
+
+from absl import app, flags  # noqa: E402
+from ml_collections import config_flags  # noqa: E402
 
 ALL = "cont,ar,adahorizon,act_temporal,cogact,hybridvla"
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Training config (defaults for eval and workdir).")
@@ -48,6 +52,7 @@ _NAME = flags.DEFINE_string("name", None, "Run folder name (default eval_<time>)
 _LIBERO = flags.DEFINE_string("libero_suites", "libero_spatial", "LIBERO suites (benchmark=libero).")
 _TRIALS = flags.DEFINE_integer("trials", 50, "LIBERO trials per task.")
 _WORKERS = flags.DEFINE_integer("workers", 0, "LIBERO worker processes (0: one per core).")
+flags.DEFINE_bool("debug", False, "Show tracebacks instead of one-line errors (or EVLA_DEBUG=1).")
 
 
 def parse_ensemblers(text: str):
@@ -71,15 +76,19 @@ def _floats(text):
 
 def main(argv):
     del argv
-    from evla_jax.evaluation import policy as P
-    from evla_jax.evaluation import report, rollout, sweep
-
     cfg = _CONFIG.value
     ev = cfg.get("eval", {}) if cfg is not None else {}
     workdir = cfg.workdir if cfg is not None else "runs/eval"
     ckpt = _CKPT.value or (cfg.workdir if cfg is not None else None)
     out = _OUT.value or os.path.join(workdir, "eval")
     seeds = [int(s) for s in _SEEDS.value.split(",") if s.strip()]
+    if ckpt and (_POLICY.value == "vla" or _BENCH.value == "libero") and not os.path.isdir(ckpt):
+        what = f"--checkpoint={ckpt}" if _CKPT.value else f"the config's workdir {ckpt} (no --checkpoint)"
+        raise ValueError(f"{what}: no such folder; train first (python train.py --config=...) or pass "
+                         f"--checkpoint=a run's workdir (e.g. runs/sim_cpu) or its checkpoints/ folder")
+    from evla_jax.evaluation import policy as P
+    from evla_jax.evaluation import report, rollout, sweep
+
     if _BENCH.value == "libero":
         from evla_jax.evaluation import libero
 
@@ -114,4 +123,4 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    app.run(main)
+    cli.run_absl(main, "eval.py")

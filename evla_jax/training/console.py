@@ -45,6 +45,7 @@ class CtrlC:
         self.checkpoint_dir = checkpoint_dir
         self.stop = False  # leave the loop after saving (SIGINT or SIGTERM)
         self.interrupted = False  # it was Ctrl-C: the run raises TrainingInterrupted
+        self.compiling = False  # first_call is waiting: its own message says what happened
         self._old: dict = {}
 
     def __enter__(self):
@@ -62,7 +63,8 @@ class CtrlC:
                     f"complete one{where} is kept\n")
             os._exit(INTERRUPTED)
         self.interrupted = self.stop = True
-        _stderr("\nCtrl-C: saving a checkpoint after this step, then exiting (Ctrl-C again to quit at once)\n")
+        if not self.compiling:
+            _stderr("\nCtrl-C: saving a checkpoint after this step, then exiting (Ctrl-C again to quit at once)\n")
 
     def _on_term(self, signum, frame):
         self.stop = True
@@ -87,12 +89,16 @@ def first_call(fn: Callable, args: tuple, stop: CtrlC, what: str = "the train st
 
     worker = threading.Thread(target=work, name=f"compile {what}", daemon=True)
     worker.start()
-    while worker.is_alive():
-        worker.join(0.1)
-        if stop.interrupted:
-            raise TrainingInterrupted(f"interrupted while compiling {what}: nothing was trained in this run"
-                                      + (f" (the checkpoints in {stop.checkpoint_dir} are unchanged)"
-                                         if stop.checkpoint_dir else ""))
+    stop.compiling = True
+    try:
+        while worker.is_alive():
+            worker.join(0.1)
+            if stop.interrupted:
+                raise TrainingInterrupted(f"interrupted while compiling {what}: nothing was trained in this "
+                                          f"run" + (f" (the checkpoints in {stop.checkpoint_dir} are unchanged)"
+                                                    if stop.checkpoint_dir else ""))
+    finally:
+        stop.compiling = False
     if "error" in out:
         raise out["error"]
     return out["value"]
