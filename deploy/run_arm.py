@@ -12,7 +12,9 @@
 'expert' (the simulator's scripted expert) or 'auto' (default: $EVLA_POLICY or exports/default if
 it exists, else the expert on the simulated arm). Press q, space or Esc (or send SIGINT/SIGTERM)
 to stop: the arm holds, then its servos are relaxed. Exit status 0 when the episode ended
-normally, 1 on a fault (camera lost, serial link lost, IK failing).
+normally, 1 on a fault (camera lost, serial link lost, IK failing) or a bad argument (one line
+naming it and the fix; --debug or EVLA_DEBUG=1 shows the traceback). The rate printed at the end
+is the one achieved; without --realtime the simulated arm runs unpaced.
 """
 
 from __future__ import annotations
@@ -25,6 +27,10 @@ import sys
 
 if __package__ in (None, ""):
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from evla_jax import cli  # noqa: E402  (first: quiets the imports below)
+
+cli.quiet()
 
 STOP_KEYS = ("q", " ", "\x1b")
 
@@ -49,7 +55,27 @@ def parse_args(argv=None):
     p.add_argument("--dry-run", action="store_true", help="serial: open no port, print the pulses")
     p.add_argument("--report", default=None, help="write the episode report as JSON here")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors (or EVLA_DEBUG=1)")
     return p.parse_args(argv)
+
+
+SERIAL_GLOBS = ("/dev/ttyACM*", "/dev/ttyUSB*", "/dev/cu.usbmodem*", "/dev/cu.usbserial*")
+
+
+def check_arguments(a) -> None:
+    """What can be checked before anything slow is loaded: the serial port exists, the
+    --policy folder exists. Raises ValueError naming the problem and the fix."""
+    if a.robot == "serial" and not a.dry_run and "://" not in a.port and os.name != "nt" \
+            and not os.path.exists(a.port):
+        import glob
+
+        present = sorted(p for g in SERIAL_GLOBS for p in glob.glob(g))
+        raise ValueError(f"serial port {a.port} does not exist: plug in the arm's Arduino and pass its port "
+                         f"with --port (present: {', '.join(present) or 'none'}), or use --dry-run")
+    spec = a.policy
+    if spec not in ("auto", "expert") and not spec.startswith(("ws://", "wss://")) and not os.path.isdir(spec):
+        raise ValueError(f"--policy={spec}: no such folder; export one first (python -m evla_jax.export "
+                         f"--checkpoint=RUN_DIR --out={spec}), or pass ws://HOST:PORT, expert or auto")
 
 
 def build(a, held: dict, log=print):
@@ -104,6 +130,7 @@ def build(a, held: dict, log=print):
 
 def main(argv=None) -> int:
     a = parse_args(argv)
+    check_arguments(a)
     from deploy.controller import ControlLoop
     from deploy.keyboard import KeyReader
 
@@ -116,15 +143,19 @@ def main(argv=None) -> int:
     held: dict = {}
     try:
         robot, camera, policy, ik, instruction, cfg = build(a, held)
+        rate = (f"{cfg.hz:g} Hz" if cfg.realtime
+                else f"unpaced, as fast as the simulator goes (--realtime holds {cfg.hz:g} Hz)")
         print(f"robot: {robot.name}\ncamera: {camera.name}\npolicy: {policy.name} ({policy.action_mode} actions)\n"
-              f"ik: {ik.backend}\ninstruction: {instruction!r}\nrate: {cfg.hz} Hz, at most {cfg.max_steps} steps"
-              f"{'' if cfg.realtime else ' (as fast as the simulator goes)'}; press q to stop")
+              f"ik: {ik.backend}\ninstruction: {instruction!r}\nrate: {rate}, at most {cfg.max_steps} steps; "
+              f"press q to stop")
         with KeyReader() as keys:
             def should_stop():
                 return stop["flag"] or any(k in STOP_KEYS for k in keys.poll())
 
             report = ControlLoop(robot, camera, policy, ik, instruction, cfg, stop=should_stop).run()
         print(report.summary())
+        print(f"rate achieved: {report.hz:.1f} Hz over {report.steps} steps"
+              + (f" (target {cfg.hz:g} Hz)" if cfg.realtime else " (unpaced)"))
         if report.success is not None:
             print(f"success: {report.success}")
         if a.report:
@@ -149,4 +180,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(main, "run_arm.py")

@@ -40,7 +40,12 @@ import sys
 import uuid
 from typing import Any, Mapping, Optional
 
-import jax
+if __name__ == "__main__":  # run as `python -m evla_jax.export`: quiet start-up first
+    from evla_jax import cli
+
+    cli.quiet()
+
+import jax  # noqa: E402
 import jax.numpy as jnp
 import numpy as np
 
@@ -381,7 +386,11 @@ def main(argv=None) -> int:
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--serving-layout", choices=SERVING_LAYOUTS, default="fused",
                    help="fused: LoRA merged, layers unrolled, projections fused (default); as_trained")
+    p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors (or EVLA_DEBUG=1)")
     a = p.parse_args(argv)
+    if not os.path.isdir(a.checkpoint):
+        raise ValueError(f"--checkpoint={a.checkpoint}: no such folder; pass a run's workdir (train.py's "
+                         f"--config.workdir, e.g. runs/sim_cpu) or its checkpoints/ folder")
     mcfg, graphdef, params, meta = restore_checkpoint(a.checkpoint, a.step)
     cfg = meta["config"]
     crop = a.center_crop
@@ -399,4 +408,4 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    cli.run(main, "evla_jax.export")

@@ -21,7 +21,12 @@ import os
 import sys
 import time
 
-import jax
+if __name__ == "__main__":  # run as `python -m evla_jax.sim.collect`: quiet start-up first
+    from evla_jax import cli
+
+    cli.quiet()
+
+import jax  # noqa: E402
 import numpy as np
 
 from evla_jax.sim import cpu_env, kinematics, tasks as sim_tasks
@@ -195,6 +200,7 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--dry_run", action="store_true", help="measure success only: no images, no dataset")
     ap.add_argument("--report", default="", help="write per-task success rates to this JSON file")
+    ap.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors (or EVLA_DEBUG=1)")
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error(f"--episodes={args.episodes}: need at least 1")
@@ -231,4 +237,4 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(lambda: 0 if main() else 1, "evla_jax.sim.collect")
