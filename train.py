@@ -15,8 +15,6 @@ JAX environment (coordinator address, process count/id) and --distributed.
 
 from __future__ import annotations
 
-import glob
-import json
 import os
 import sys
 
@@ -27,53 +25,14 @@ from evla_jax import cli  # noqa: E402  (first: quiets the imports below)
 cli.quiet()
 cli.check_config_flag(default="configs/sim.py")
 
+from evla_jax.training.run_status import final_loss_line, latest_step, saved_evaluation  # noqa: E402
+
 from absl import flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
 _CONFIG = config_flags.DEFINE_config_file("config", "configs/sim.py", "Training config file.")
 _DISTRIBUTED = flags.DEFINE_bool("distributed", False, "Call jax.distributed.initialize() first.")
 flags.DEFINE_bool("debug", False, "Show tracebacks instead of one-line errors (or EVLA_DEBUG=1).")
-
-
-def latest_step(workdir: str) -> int | None:
-    """The newest complete checkpoint step in workdir/checkpoints, without importing Orbax
-    (its folders are renamed to the bare step number only once complete)."""
-    steps = [int(n) for n in os.listdir(os.path.join(workdir, "checkpoints")) if n.isdigit()] \
-        if os.path.isdir(os.path.join(workdir, "checkpoints")) else []
-    return max(steps) if steps else None
-
-
-def saved_evaluation(config, step: int) -> str | None:
-    """The newest report folder in workdir/eval written after checkpoint `step` with the
-    config's eval settings (suite, episodes, envs, seed, ensembler), else None."""
-    ckpt_time = os.path.getmtime(os.path.join(config.workdir, "checkpoints", str(step)))
-    ev = config.eval
-    for path in sorted(glob.glob(os.path.join(config.workdir, "eval", "*", "episodes.json")),
-                       key=os.path.getmtime, reverse=True):
-        if os.path.getmtime(path) < ckpt_time:
-            break
-        try:
-            with open(path) as f:
-                meta = json.load(f)["meta"]
-        except (OSError, ValueError, KeyError):
-            continue
-        cells = meta.get("cells") or [""]
-        if (meta.get("suites") == [ev.suite] and meta.get("episodes_per_task") == ev.episodes_per_task
-                and meta.get("num_envs") == ev.num_envs and meta.get("seeds") == [config.seed]
-                and str(cells[0]).startswith(str(ev.ensembler))):
-            return os.path.dirname(path)
-    return None
-
-
-def final_loss_line(workdir: str, history: list) -> str | None:
-    row = history[-1] if history else None
-    if row is None and os.path.isfile(os.path.join(workdir, "train_summary.json")):
-        with open(os.path.join(workdir, "train_summary.json")) as f:
-            row = json.load(f)
-    if not row:
-        return None
-    return (f"final loss {row['loss']:.4f} at micro-step {row['step']} (ce {row['ce']:.4f}, "
-            f"l1 {row['l1']:.4f}, token accuracy {row['token_accuracy']:.3f})")
 
 
 def already_complete(config) -> bool:
@@ -85,7 +44,7 @@ def already_complete(config) -> bool:
         return False
     print(f"training already complete: step {step} of {total} in {os.path.abspath(config.workdir)}/checkpoints"
           " (raise --config.train.steps to train further, or pick another --config.workdir)")
-    line = final_loss_line(config.workdir, [])
+    line = final_loss_line(config.workdir, [], step)
     if line:
         print(line)
     if not config.eval.enabled or config.data.fake:
