@@ -71,9 +71,24 @@ def main(argv):
 
     if _DISTRIBUTED.value:
         jax.distributed.initialize()
+    from evla_jax.training.console import TrainingInterrupted
     from evla_jax.training.pipeline import train_from_config
 
-    result = train_from_config(config)
+    try:
+        result = train_from_config(config)
+    except TrainingInterrupted:
+        raise  # its message says what was saved
+    except KeyboardInterrupt:  # Ctrl-C outside the training loop: say what state the run is in
+        step, total = latest_step(config.workdir), int(config.train.steps) * int(config.optim.grad_accum)
+        if step is not None and step >= total:
+            raise KeyboardInterrupt(f"interrupted during the evaluation; training is complete (step {step} in "
+                                    f"{config.workdir}/checkpoints): evaluate it with python eval.py "
+                                    f"--checkpoint={config.workdir}") from None
+        if step is None:
+            raise KeyboardInterrupt("interrupted before the first checkpoint: nothing was saved; run the "
+                                    "same command to start again") from None
+        raise KeyboardInterrupt(f"interrupted; the last checkpoint is step {step} of {total} in "
+                                f"{config.workdir}/checkpoints: run the same command to resume") from None
     line = final_loss_line(config.workdir, result["train"].get("history", []))
     print(line or "no training step was run")
     print(f"checkpoints: {os.path.abspath(config.workdir)}/checkpoints")
