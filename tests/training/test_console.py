@@ -1,6 +1,8 @@
 """training/console.py: metrics are read in step order and only from finished steps, with at
 most `lead` steps in flight; Ctrl-C in the training loop (a real SIGINT to this process) saves
-the current step and raises TrainingInterrupted, and the saved run resumes exactly."""
+the current step, with its data stream position, and raises TrainingInterrupted. (Resuming from
+such a checkpoint is test_training.py's exact-resume test; tests/test_entry_points.py resumes an
+interrupted train.py.)"""
 
 from __future__ import annotations
 
@@ -66,11 +68,3 @@ def test_ctrl_c_in_the_loop_saves_this_step_and_raises(tmp_path):
     assert ckpt.restore_metadata(stopped)["data"]["position"] == stopped  # the stream position too
     ckpt.close()
     assert not os.path.exists(os.path.join(cfg.workdir, "train_summary.json"))  # not finished
-    # the interrupted run resumes where it stopped and matches an uninterrupted one
-    cfg.train.steps = stopped + 2
-    resumed = trainer.run(cfg, progress=False, log=logs.append)
-    assert f"resumed from {ckdir} at micro-step {stopped}" in logs
-    full = trainer.run(debug_config(str(tmp_path / "full"), steps=stopped + 2), progress=False,
-                       log=lambda s: None)
-    assert [h["loss"] for h in resumed["history"]] == [h["loss"] for h in full["history"]][stopped:]
-    assert os.path.isfile(os.path.join(cfg.workdir, "train_summary.json"))
