@@ -25,8 +25,9 @@ ENV = {"PYTHONPATH": ROOT, "JAX_PLATFORMS": "cpu", "CUDA_VISIBLE_DEVICES": "",
 
 
 def _env(**extra):
-    e = dict(os.environ, **ENV, **extra)
+    e = dict(os.environ, **ENV)
     e.pop("EVLA_DEBUG", None)
+    e.update(extra)
     return e
 
 

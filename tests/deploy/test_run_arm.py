@@ -36,6 +36,11 @@ def test_no_arguments_runs_the_simulated_arm_and_reports_success(capsys, monkeyp
     assert "robot: sim real/pick_ball_away" in out and "camera: sim" in out
     assert "ended by success" in out and "success: True" in out
     assert " Hz" in out and "step   10" in out  # rate and timing printed live
+    # unpaced without --realtime, and the rate reported is the one measured over the episode
+    assert "rate: unpaced, as fast as the simulator goes (--realtime holds 10 Hz)" in out
+    achieved = float(out.split("rate achieved: ")[1].split(" Hz")[0])
+    summary_hz = float(out.split("ended by success")[1].split(" Hz;")[0].rsplit(" ", 1)[-1])
+    assert achieved == pytest.approx(summary_hz, abs=0.051) and achieved > 0
 
 
 def test_a_stale_camera_holds_then_stops_the_arm():
