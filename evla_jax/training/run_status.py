@@ -35,16 +35,23 @@ def saved_evaluation(config, step: int) -> str | None:
             continue
         cells = meta.get("cells") or [""]
         if (meta.get("suites") == [ev.suite] and meta.get("episodes_per_task") == ev.episodes_per_task
-                and meta.get("num_envs") == ev.num_envs and meta.get("seeds") == [config.seed]
+                and meta.get("num_envs") == ev.num_envs and meta.get("seeds") == [_eval_seed(config)]
                 and str(cells[0]).startswith(str(ev.ensembler))):
             return os.path.dirname(path)
     return None
 
 
+def _eval_seed(config) -> int:
+    """training.pipeline.eval_seed without importing it (it imports jax)."""
+    seed = config.eval.get("seed", None)
+    return int(seed) if seed is not None else int(config.seed) + 200_000
+
+
 def final_loss_line(workdir: str, history: list, step: int | None = None) -> str | None:
     """From the run's history if it trained, else from train_summary.json if that was written
     at `step` (the run's latest checkpoint)."""
-    row = history[-1] if history else None
+    rows = [r for r in history if r.get("kind", "train") == "train"]  # not the hooks' rows
+    row = rows[-1] if rows else None
     if row is None and os.path.isfile(os.path.join(workdir, "train_summary.json")):
         try:
             with open(os.path.join(workdir, "train_summary.json")) as f:
