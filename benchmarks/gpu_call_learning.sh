@@ -1,5 +1,5 @@
 # Device call for issue 16 (one H100, about 9.5 min): two processes share the GPU.
-#  A: the CPU default's model size (configs/sim.py:cpu, 56 px) in recipe variants, trained on the
+#  A: the CPU default (configs/sim.py:cpu: its model, 56 px, its six tasks) and variants, trained on the
 #     GPU (the same learning, minutes instead of hours), judged on held-out episodes and
 #     validation seeds only;
 #  B: the `small` model recipe (configs/sim.py:gpu, 112 px): collect, train with held-out
@@ -9,14 +9,13 @@
 source benchmarks/gpu_setup.sh
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 mkdir -p "$OUT/cpu" "$OUT/gpu"
-A_VARIANTS=${A_VARIANTS:-"p_lr1e3: model.overrides.use_proprio=True optim.lr=1e-3 train.steps=2000 optim.total_steps=2000 ; \
-np_lr1e3: optim.lr=1e-3 train.steps=2000 optim.total_steps=2000 ; \
-p_lr1e3_noaug: model.overrides.use_proprio=True optim.lr=1e-3 train.steps=2000 optim.total_steps=2000 data.augment=False ; \
-p_lr1e3_d2: model.overrides.use_proprio=True model.overrides.llm_depth=2 optim.lr=1e-3 train.steps=2000 optim.total_steps=2000 ; \
-p_lr1e3_4k: model.overrides.use_proprio=True optim.lr=1e-3 train.steps=4000 optim.total_steps=4000 ; \
-p_lr3e4: model.overrides.use_proprio=True train.steps=2000 optim.total_steps=2000"}
+A_VARIANTS=${A_VARIANTS:-"default: ; \
+lr2e3: optim.lr=2e-3 optim.warmup_steps=100 ; \
+steps4k: train.steps=4000 optim.total_steps=4000 ; \
+aug: data.augment=True ; \
+no_proprio: model.overrides.use_proprio=False"}
 B_VARIANTS=${B_VARIANTS:-"small: model.overrides.use_proprio=True train.steps=4000 optim.total_steps=4000 train.time_budget_s=210 train.eval_every=1000 train.eval_episodes=2"}
-timeout 560 python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 48 \
+timeout 560 python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 46 \
   --val_episodes 3 --eval_episodes 4 --eval_num_envs 48 --num_envs 48 --total_s 545 \
   --variants "$A_VARIANTS" > "$OUT/a.log" 2>&1 &
 timeout 575 python benchmarks/learning_sweep.py --out "$OUT/gpu" --work /tmp/lw_gpu --base gpu --episodes 150 \

@@ -9,6 +9,10 @@
 
 from configs.common import base_config
 
+# The CPU default's share of the in-distribution suite: every object, every direction, stacking
+# and both drawer tasks (sim/tasks.py names).
+CPU_TASKS = "pick_block_away,pick_ball_left,pick_rock_right,stack_block_on_block2,open_drawer,close_drawer"
+
 
 def get_config(variant: str = "cpu"):
     c = base_config()
@@ -43,31 +47,49 @@ def get_config(variant: str = "cpu"):
     c.eval.num_envs = 16
     c.eval.ensembler = "adahorizon"
 
+    c.model.overrides.use_proprio = True  # the arm's pose and fingers as one more token (issue 16)
+    c.train.eval_every = 0  # closed-loop checks on validation seeds while training (set per variant)
+    c.train.eval_episodes = 2
+
     if variant == "cpu":
-        # The `small` model needs ~1 s a forward on 2 CPU cores; on the CPU the default trains the
-        # debug towers with a wider 4-layer decoder instead (~1M parameters) at 56 px.
+        # Sized for 2 CPU cores and about 30 minutes, everything included (README): the debug towers
+        # with a wider 4-layer decoder (~1M parameters) at 56 px, on SIX of the twelve tasks of the
+        # in-distribution suite (one per object and direction, stacking and both drawer tasks);
+        # :gpu trains the whole suite. Augmentation is off: the in-distribution scenes never change
+        # their look, and it did not speed learning here (docs/learning.md).
         c.model.size = "debug"
         c.model.overrides.llm_width = 128
         c.model.overrides.llm_depth = 4
         c.model.overrides.llm_heads = 4
         c.model.overrides.llm_kv_heads = 4
         c.model.overrides.llm_mlp_dim = 344
-        c.collect.episodes = 10
+        c.collect.tasks = CPU_TASKS
+        c.collect.episodes = 46
+        c.collect.val_episodes = 2  # 46 + 2 = 3 batches of 16
         c.collect.image_size = 56
-        c.data.datasets = [("evla_sim_real_56px", 1.0)]
-        c.optim.total_steps = 1000
-        c.train.steps = 1000
-        c.train.save_every = 250
+        c.data.datasets = [("evla_sim_real6_56px", 1.0)]
+        c.data.augment = False
+        c.optim.lr = 1e-3
+        c.optim.total_steps = 2000
+        c.train.steps = 2000
+        c.train.save_every = 500
+        c.train.eval_every = 500
+        c.eval.episodes_per_task = 8
     elif variant == "gpu":
-        c.collect.episodes = 200
-        c.optim.total_steps = 20_000
-        c.train.steps = 20_000
+        # the `small` model (42M) at 112 px on the whole in-distribution suite, with augmentation
+        c.collect.episodes = 150
+        c.collect.val_episodes = 3
+        c.collect.num_envs = 51  # 150 + 3 = 3 batches of 51
+        c.optim.total_steps = 6000
+        c.train.steps = 6000
         c.train.batch_size = 64
-        c.train.save_every = 2000
-        c.eval.episodes_per_task = 20
-        c.eval.num_envs = 64
+        c.train.save_every = 1000
+        c.train.eval_every = 1500
+        c.eval.episodes_per_task = 50
+        c.eval.num_envs = 50
     elif variant == "debug":
         c.model.size = "debug"
+        c.model.overrides.use_proprio = False
         c.collect.episodes = 2
         c.collect.val_episodes = 1
         c.collect.num_envs = 3
