@@ -66,7 +66,11 @@ def _grasp_target(task, es, qpos):
     info = sim_model.scene_info()
     if task.kind in ("drawer_open", "drawer_close"):
         h = jnp.asarray(DRAWER_BODY_POS + HANDLE_OFFSET) + jnp.array([0.0, 1.0, 0.0]) * qpos[info.drawer_qadr]
-        return h + jnp.array([0.0, 0.0, 0.002]), jnp.float32(0.0), jnp.float32(0.5)
+        # fully open on the approach, as for objects: the LIBERO gripper transform training uses
+        # (1 - clip(1 - 2g, 0, 1)) maps any command >= 0.5 to 1, so a half-open 0.5 would be
+        # TAUGHT as fully open while the recorded fingers show half open: a state the taught
+        # action never reproduces (docs/learning.md, section 1)
+        return h + jnp.array([0.0, 0.0, 0.002]), jnp.float32(0.0), jnp.float32(1.0)
     a = info.free_qadr[task.obj]
     p = qpos[a:a + 3]
     period = np.pi / 2 if task.obj in ("block", "block2", "d_cube") else np.pi

@@ -32,7 +32,7 @@ def test_collect_writes_rlds(tmp_path):
     assert steps[0]["observation"]["joint_state"].shape == (7,)
     assert steps[0]["language_instruction"].decode() == tasks.get_task("close_drawer").instruction
     grip = np.array([s["action"][6] for s in steps])
-    assert set(np.unique(grip)) <= {-1.0, 0.0, 1.0} and grip[0] == 0.0  # half-open (0.5) on approach
+    assert set(np.unique(grip)) <= {-1.0, 1.0} and grip[0] == -1.0  # fully open (1) on approach
     assert (grip == 1.0).any()  # closed on the handle: LIBERO raw +1
     assert steps[-1]["reward"] == 1.0 and sum(s["reward"] for s in steps) == 1.0
     # state is the proprio: fingers open at the start of an episode

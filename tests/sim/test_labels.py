@@ -61,7 +61,9 @@ def test_replay_of_recorded_labels_on_mujoco_c():
     assert r["raw_state_max_err"] == 0.0, "the raw replay left the recorded trajectory: labels misaligned"
     for v in labels.VARIANTS:
         assert r["variants"][v]["success"] == 2, (v, r["variants"])
-    assert r["max_change"]["gripper"][6] == 0.5  # the approach's half-open 0.5 is taught as 1
+    # the taught gripper is the executed one (the drawer's approach used to command a half-open
+    # 0.5, which the LIBERO transform teaches as fully open 1)
+    assert r["max_change"]["gripper"][6] == 0.0
     assert max(r["max_change"]["taught_bins"][:6]) > 0
 
 
