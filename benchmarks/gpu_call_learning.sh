@@ -1,4 +1,4 @@
-# Device call for issue 16 (one H100, about 9.5 min): two processes share the GPU.
+# Device call for issue 16 (one H100, about 8 min): two processes share the GPU.
 #  A: the CPU default (configs/sim.py:cpu: its model, 56 px, its six tasks) and variants, trained on the
 #     GPU (the same learning, minutes instead of hours), judged on held-out episodes and
 #     validation seeds only;
@@ -14,13 +14,13 @@ lr2e3: optim.lr=2e-3 optim.warmup_steps=100 ; \
 steps4k: train.steps=4000 optim.total_steps=4000 ; \
 aug: data.augment=True ; \
 no_proprio: model.overrides.use_proprio=False"}
-B_VARIANTS=${B_VARIANTS:-"small: model.overrides.use_proprio=True train.steps=4000 optim.total_steps=4000 train.time_budget_s=210 train.eval_every=1000 train.eval_episodes=2"}
-timeout 560 python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 46 \
-  --val_episodes 3 --eval_episodes 4 --eval_num_envs 48 --num_envs 48 --total_s 545 \
+B_VARIANTS=${B_VARIANTS:-"small: model.overrides.use_proprio=True train.steps=4000 optim.total_steps=4000 train.time_budget_s=170 train.eval_every=1000 train.eval_episodes=2"}
+timeout 470 python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 46 \
+  --val_episodes 3 --eval_episodes 4 --eval_num_envs 48 --num_envs 48 --total_s 455 \
   --variants "$A_VARIANTS" > "$OUT/a.log" 2>&1 &
-timeout 575 python benchmarks/learning_sweep.py --out "$OUT/gpu" --work /tmp/lw_gpu --base gpu --episodes 150 \
+timeout 485 python benchmarks/learning_sweep.py --out "$OUT/gpu" --work /tmp/lw_gpu --base gpu --episodes 150 \
   --collect_s 100 --val_episodes 3 --eval_episodes 4 --final_eval_episodes 50 --eval_num_envs 50 --num_envs 50 \
-  --total_s 560 --copy_curves --variants "$B_VARIANTS" > "$OUT/b.log" 2>&1 &
+  --total_s 470 --copy_curves --variants "$B_VARIANTS" > "$OUT/b.log" 2>&1 &
 wait
 grep -v -i "warp" "$OUT/a.log" | tail -12
 grep -v -i "warp" "$OUT/b.log" | tail -8
