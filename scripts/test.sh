@@ -28,8 +28,10 @@ export EVLA_REQUIRE_FIRMWARE_TOOLS=1  # a missing AVR toolchain fails the firmwa
 report_dir="$(mktemp -d)"
 trap 'rm -rf "$report_dir"' EXIT
 set +e
+# --continue-on-collection-errors: a module that fails to import (or skips at import under CI) fails
+# the run without hiding every other module's results
 python -m pytest -m "not slow and not gpu" -q -rs -p no:cacheprovider --durations=30 \
-  --junitxml="$report_dir/junit.xml" "$@"
+  --continue-on-collection-errors --junitxml="$report_dir/junit.xml" "$@"
 rc=$?
 set -e
 if [ "$rc" -eq 5 ]; then  # pytest's "no tests collected": a selection that runs nothing is an error here

@@ -43,8 +43,8 @@ def test_collect_writes_rlds(tmp_path):
 def _replay_lines_up(tfds, eps, seed, size):
     """Observations and actions line up: the recorded episodes replayed from the same resets.
     At every step t the scripted expert, given the state recorded at t, chooses the recorded
-    action t, and applying action t to state t gives the recorded state (and image) t + 1; the
-    episode ends at the step its success latches. collect's batch 0 of task 0 runs on
+    action t, and applying action t to state t gives the recorded state t + 1 (and image, checked
+    at the first and the last step); the episode ends at the step its success latches. collect's batch 0 of task 0 runs on
     split(fold_in(fold_in(key(seed), 0), 0)) = (reset key, expert key), split again per env."""
     import jax
 
@@ -70,10 +70,13 @@ def _replay_lines_up(tfds, eps, seed, size):
         for i in live:
             np.testing.assert_allclose(obs["proprio"][i], rec[i]["state"][t], atol=1e-6, err_msg=f"env {i} t {t}")
             np.testing.assert_allclose(obs["joint_state"][i], rec[i]["joint_state"][t], atol=1e-6)
-            assert np.abs(obs["image"][i].astype(int) - rec[i]["image"][t]).mean() < 4  # JPEG
+            if "image" in obs:
+                assert np.abs(obs["image"][i].astype(int) - rec[i]["image"][t]).mean() < 4, (i, t)  # JPEG
             act[i] = rec[i]["action"][t]
             act[i, 6] = (1.0 - act[i, 6]) / 2.0  # LIBERO raw -> env gripper (1 open .. 0 closed)
             np.testing.assert_allclose(expert[i], act[i], atol=1e-6, err_msg=f"env {i} t {t}")
+        # images are compared at the first and the last recorded step only (rendering is the slow part)
+        env.render = any(t + 2 == len(r["action"]) for r in rec)
         obs, done, succ = env.step(act)
         for i in live:  # done exactly after the last recorded step
             assert done[i] == (t == len(rec[i]["action"]) - 1) and succ[i] == done[i], (i, t)
