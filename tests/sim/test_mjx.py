@@ -103,7 +103,7 @@ def test_fast_mjx_scan_follows_mujoco_c():
     class Replay(P.ExpertPolicy):
         def __init__(self):
             super().__init__()
-            self.cache_key = ("fast-mjx-replay", self.chunk_len)
+            self.cache_key = ("fast-mjx-replay", id(self))  # its own program: apply records into `seen`
 
         def batch_params(self, task, keys, backend):
             pad = np.zeros((acts.shape[0], self.chunk_len, 7), np.float32)
