@@ -131,3 +131,31 @@ def test_rollout_reports_holds_and_latency_zero_replays_the_expert():
     assert res.length[1] >= 22  # the expert needs 27 ticks here; held ticks 0-1, 10-11, 20-21
     np.testing.assert_array_equal(res.idle, [0, 6])  # sync at 2 ticks: 2 per chunk of 8
     np.testing.assert_array_equal(np.nonzero(res.query[:, 1])[0], [0, 10, 20])
+
+
+@pytest.mark.slow  # compiles the scan twice (~4 min wall on the shared 2 cores)
+def test_mjx_scan_with_modelled_latency_matches_the_step_loop():
+    import dataclasses
+
+    from evla_jax.evaluation import rollout
+    from evla_jax.sim import tasks as sim_tasks
+
+    from .test_scan import FAKE, ToGoal, _loop_reference
+
+    task = dataclasses.replace(sim_tasks.get_task("real/pick_block_away"), max_steps=30)
+    groups = [control.Group(get_ensembler("adahorizon"), 8, latency_ticks=(0, 1, 2, 2, 0, 1, 2, 2),
+                            asynchronous=(False,) * 4 + (True,) * 4)]
+    keys = jax.random.split(jax.random.key(0), 8)
+    pol = ToGoal()
+    res = rollout.run_batch_mjx(pol, groups, task, 0, keys, render_size=8, render=True, env=FAKE)
+    s, steps, q, hz, _ = _loop_reference(pol, groups, task, keys, ())
+    np.testing.assert_array_equal(res.success, s)
+    np.testing.assert_array_equal(res.length, steps)
+    np.testing.assert_array_equal(res.queries, q)
+    np.testing.assert_array_equal(res.horizon, hz[:res.horizon.shape[0]])
+    assert s.any()
+    # async waits only for the first chunk (horizons >= 4 cover a 2-tick latency); sync per chunk
+    np.testing.assert_array_equal(res.idle[4:], [0, 1, 2, 2])
+    L = np.array([1, 2, 2])  # sync: L ticks per chunk, the last wait possibly cut by the episode's end
+    assert res.idle[0] == 0 and np.all(res.idle[1:4] >= (res.queries[1:4] - 1) * L)
+    assert np.all(res.idle[1:4] <= res.queries[1:4] * L)
