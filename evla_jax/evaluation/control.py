@@ -97,8 +97,8 @@ class ControlState:
     """ens: one ensembler state per group; queue "N K D" the chunk being executed; qlen "N" its
     horizon; qpos "N" the next index to execute; active "N" episode still running;
     steps "N" actions executed while active; queries "N" chunks taken; last "N D" the last
-    action executed while active; aq: the AsyncQueue of a modelled-latency run (None: sync;
-    then queue / qlen / qpos / last mirror it and steps counts active ticks)."""
+    action executed while active; aq: the AsyncQueue of a modelled-latency run (None without
+    one; with one, queue / qlen / qpos / last mirror it and steps counts active ticks)."""
 
     ens: tuple[Any, ...]
     queue: jax.Array
@@ -152,6 +152,7 @@ def _init_async(groups: Sequence[Group], chunk_len: int, action_dim: int):
 def idle_ticks(cs: ControlState):
     """"N" active ticks with no new target (holds) of a modelled-latency run; None when sync."""
     return None if cs.aq is None else cs.aq.ticks - cs.aq.fresh
+
 
 def needs_query(cs: ControlState) -> jax.Array:
     return cs.active & (cs.qpos >= cs.qlen)
