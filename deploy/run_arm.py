@@ -57,6 +57,8 @@ def parse_args(argv=None):
                    help="asynchronous inference (=sync: the same loop asking only when the queue is empty)")
     p.add_argument("--sim-image-size", type=int, default=128,
                    help="camera frame size of the simulated arm when the policy takes no images (the expert)")
+    p.add_argument("--max-chunk-age", type=float, default=1.0,
+                   help="s; --async drops a chunk whose observation is older than this when it arrives")
     p.add_argument("--policy-delay-ms", type=float, default=0.0,
                    help="make every policy call take at least this long (a slow GPU or link stand-in)")
     return p.parse_args(argv)
@@ -78,7 +80,10 @@ def async_options(a, robot, policy, cfg, held: dict):
     if a.policy_delay_ms > 0:
         policy = held["policy"] = SlowPolicy(policy, a.policy_delay_ms / 1e3)
     if a.asynchronous:
-        cfg = AsyncLoopConfig(**{**vars(cfg), "realtime": True}, sync=a.asynchronous == "sync")
+        if a.max_chunk_age <= 0:
+            raise SystemExit(f"--max-chunk-age={a.max_chunk_age}: use a bound > 0 s (default 1.0)")
+        cfg = AsyncLoopConfig(**{**vars(cfg), "realtime": True}, sync=a.asynchronous == "sync",
+                              max_chunk_age_s=a.max_chunk_age)
     return policy, cfg
 
 
