@@ -116,6 +116,19 @@ class AsyncControlLoop(ControlLoop):
                              f"action(s): asynchronous inference needs chunks longer than the latency "
                              f"(use --policy=expert, the lookahead expert on the sim, or a chunked export)")
 
+    def warm_up(self):
+        """Compile the queue's jitted functions now, not on the episode's first tick."""
+        from evla_jax.actions import async_queue as aql
+
+        receive, wants, request, pop, clear = _queue_fns(self.mode == "absolute")
+        q, one = aql.init(1, self.chunk_len, self.action_dim), np.ones(1, bool)
+        q = request(q, one, np.int32(0))
+        q, _ = receive(q, one, np.zeros((1, self.chunk_len, self.action_dim), np.float32), np.ones(1, np.int32),
+                       np.int32(0))
+        wants(q, one)
+        pop(q, one)
+        clear(q, one)
+
     def _chunk(self, ps):
         """PolicyStep -> (actions "1 K D", horizon "1"), padded / cut to the queue's K."""
         a = np.asarray(ps.actions, np.float32).reshape(-1, self.action_dim)[: self.chunk_len]
@@ -127,6 +140,7 @@ class AsyncControlLoop(ControlLoop):
         from evla_jax.actions import async_queue as aql
 
         cfg, robot = self.cfg, self.robot
+        self.warm_up()
         period = 1.0 / cfg.hz
         receive, wants, request, pop, clear = _queue_fns(self.mode == "absolute")
         ticks = lambda s: int(math.ceil(round(s * cfg.hz, 9)))
