@@ -127,20 +127,6 @@ def _protocol():
     return protocol
 
 
-@contextlib.contextmanager
-def open_arm_link(port: str, boot_timeout: float = 3.0, **kw):
-    """An ArmLink after the boot handshake; closed (servos relaxed) on exit."""
-    hp = _protocol()
-    link = hp.ArmLink.open(port, **kw)
-    try:
-        link.connect(boot_timeout=boot_timeout)
-        yield link
-    finally:
-        with contextlib.suppress(Exception):
-            link.relax()
-        link.close()
-
-
 class SerialArm(Arm):
     """The real arm: Arduino Uno + PCA9685 behind deploy/protocol.py's ArmLink."""
 

@@ -250,8 +250,8 @@ def main(argv=None) -> int:
     if a.cmd == "default":
         print(f"wrote {default_calibration().save(a.out)}")
         return 0
-    from deploy.arm import open_arm_link
     from deploy.keyboard import KeyReader
+    from deploy.protocol import open_arm_link
 
     start = Calibration.load(a.start) if a.start else default_calibration()
     print(Jogger.__doc__)

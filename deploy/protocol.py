@@ -13,6 +13,7 @@ from evla_jax.
 from __future__ import annotations
 
 import binascii
+import contextlib
 import enum
 import struct
 import time
@@ -365,3 +366,17 @@ class ArmLink:
             raise ValueError(f"oscillator {osc_hz} Hz outside 20-30 MHz: measure it "
                              "(real ones run 23-27 MHz)")
         return self.request(Msg.SET_OSC, struct.pack("<I", osc_hz)).data[0]
+
+
+@contextlib.contextmanager
+def open_arm_link(port: str, boot_timeout: float = 3.0, **kw):
+    """An ArmLink on serial device `port` after the boot handshake; servos relaxed and the port
+    closed on exit. kw go to ArmLink() (timeout, retries)."""
+    link = ArmLink.open(port, **kw)
+    try:
+        link.connect(boot_timeout=boot_timeout)
+        yield link
+    finally:
+        with contextlib.suppress(Exception):
+            link.relax()
+        link.close()

@@ -25,7 +25,7 @@ All actions are in the dataset's units (unnormalized); the gripper is 1 = open .
 
 `export_policy(...)` is the core the CLI wraps; tests call it with a model built in the test.
 Loading needs jax only (export_runtime.py); this file imports the model and, for --checkpoint,
-the training code.
+training.checkpoints.restore_policy (weights only: no optimizer, nothing else from training).
 """
 
 from __future__ import annotations
@@ -321,47 +321,7 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
     return out_dir
 
 
-# ----------------------------------------------------------------------------- --checkpoint
-
-
-def restore_checkpoint(directory: str, step: Optional[int] = None):
-    """(model_config, graphdef, params, metadata) of an Orbax checkpoint written by training.
-
-    `directory` is a run's workdir or its checkpoints/ folder. Only the weights are used; the
-    optimizer state is restored alongside (Orbax needs the whole saved tree) and dropped.
-    """
-    import ml_collections
-    from flax import nnx
-
-    from evla_jax.training import trainer
-    from evla_jax.training.checkpoints import Checkpointer, abstract_with_shardings
-    from evla_jax.training.optimizer import OptimizerConfig, make_optimizer
-    from evla_jax.training.state import TrainState
-
-    d = os.path.join(directory, "checkpoints") if os.path.isdir(os.path.join(directory, "checkpoints")) else directory
-    ckpt = Checkpointer(d, async_save=False)
-    meta = ckpt.restore_metadata(step)
-    config = ml_collections.ConfigDict(meta["config"])
-    mcfg = trainer.model_config_from(config)
-    filt = trainer.trainable_filter_for(mcfg)
-    tx = make_optimizer(OptimizerConfig(**dict(config.optim)))
-    rng = jax.random.PRNGKey(0)
-
-    def init():
-        model = mcfg.create(rng)
-        _, trainable, frozen = nnx.split(model, filt, ...)
-        return TrainState(step=jnp.zeros((), jnp.int32), trainable=trainable, frozen=frozen,
-                          opt_state=tx.init(trainable), rng=rng)
-
-    graphdef, _, _ = nnx.split(nnx.eval_shape(lambda: mcfg.create(rng)), filt, ...)
-    abstract = jax.eval_shape(init)
-    dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    abstract = abstract_with_shardings(abstract, jax.tree_util.tree_map(lambda _: dev, abstract))
-    restored = ckpt.restore(abstract, step)
-    state = restored["state"]
-    meta["step"] = int(state.step)
-    meta["directory"] = d
-    return mcfg, graphdef, (state.trainable, state.frozen), meta
+# ----------------------------------------------------------------------------- the CLI (--checkpoint)
 
 
 def main(argv=None) -> int:
@@ -382,7 +342,9 @@ def main(argv=None) -> int:
     p.add_argument("--serving-layout", choices=SERVING_LAYOUTS, default="fused",
                    help="fused: LoRA merged, layers unrolled, projections fused (default); as_trained")
     a = p.parse_args(argv)
-    mcfg, graphdef, params, meta = restore_checkpoint(a.checkpoint, a.step)
+    from evla_jax.training.checkpoints import restore_policy
+
+    mcfg, graphdef, params, meta = restore_policy(a.checkpoint, a.step)  # weights only, one device
     cfg = meta["config"]
     crop = a.center_crop
     if crop is None:

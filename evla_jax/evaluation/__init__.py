@@ -2,20 +2,43 @@
 (control.py, rollout.py), sweeps (sweep.py), reports (report.py), policies (policy.py), the
 LIBERO runner (libero.py). Entry points:
 
-  evaluate(policy, suite, ensembler, episodes_per_task, num_envs, seed, out_dir) -> dict   (rollout.py)
+  evaluate(policy, suite, ensembler, episodes_per_task, num_envs, seed, out_dir) -> dict   (below)
   evaluate_checkpoint(checkpoint_dir, ...same...) -> dict        load_policy + evaluate (train.py)
   load_policy(checkpoint_dir) -> VLAPolicy; ExpertPolicy(); ZeroPolicy()                 (policy.py)
 
-Imports are lazy so that `import evla_jax.evaluation` stays cheap. Nothing here trains.
+Imports are lazy so that `import evla_jax.evaluation` stays cheap. Nothing here trains: of
+evla_jax.training only training.checkpoints (restore_policy) is used. Import direction inside:
+this file -> sweep -> rollout -> control (no cycles).
 """
 
 from __future__ import annotations
 
 
-def evaluate(*args, **kw):
-    from evla_jax.evaluation.rollout import evaluate as _evaluate
+def evaluate(policy, suite: str = "in_distribution", ensembler="adahorizon", episodes_per_task: int = 10,
+             num_envs: int = 32, seed: int = 7, out_dir: str | None = None, *, backend: str = "auto",
+             thresholds=None, max_steps: int | None = None, videos: int = 2, progress: bool = True,
+             tasks=None) -> dict:
+    """Evaluate `policy` on one suite with one or more ensemblers.
 
-    return _evaluate(*args, **kw)
+    policy: policy.Policy (load_policy(dir), ExpertPolicy(), ZeroPolicy()); suite: a sim suite
+    name or its Table III alias ("in_distribution" = "real"); ensembler: a name,
+    {"name": ..., **options}, or a list of them; thresholds: an AdaHorizon grid (floats) evaluated
+    in the same batches; out_dir: the run folder for the reports (None: no files); backend:
+    "cpu" | "mjx" | "auto" (rollout.py). Returns {"summary": markdown, "success_rate", "ci95",
+    "per_cell", "records", "run_dir"}; "per_cell" maps "suite/ensembler" to
+    {"success", "episodes", "rate", "ci95"}."""
+    from evla_jax.evaluation import report, sweep
+
+    ens = ensembler if isinstance(ensembler, (list, tuple)) else [ensembler]
+    cells = sweep.make_cells(ens, thresholds)
+    result = sweep.run_sweep(policy, [suite], cells, episodes_per_task=episodes_per_task, num_envs=num_envs,
+                             seeds=[seed], backend=backend, max_steps=max_steps, videos=videos,
+                             progress=progress, tasks=tasks)
+    run_dir = report.write_report(out_dir, result) if out_dir else None
+    table = report.summarize(result.records)
+    k, n = sum(r["success"] for r in table.values()), sum(r["episodes"] for r in table.values())
+    return {"summary": report.markdown(result.records), "success_rate": k / max(n, 1),
+            "ci95": report.wilson(k, n), "per_cell": table, "records": result.records, "run_dir": run_dir}
 
 
 def load_policy(*args, **kw):

@@ -204,13 +204,15 @@ class ExpertPolicy(_HostCall):
 
 @dataclasses.dataclass(eq=False)
 class VLAPolicy(_HostCall):
-    """A VLA with its graphdef, weights (trainable, frozen), one dataset's statistics and the
-    prompt tokenizer. `crop_scale` is the eval centre crop (0.9 when training used the random
-    0.9-area crop, 1.0 without augmentation)."""
+    """A VLA with its graphdef, weights, one dataset's statistics and the prompt tokenizer.
+    `weights` is the tuple of states `nnx.merge(graphdef, *weights)` takes: (params,) of a 2-way
+    split (load_policy: the serving layout) or (trainable, frozen) of training's 3-way split.
+    `crop_scale` is the eval centre crop (0.9 when training used the random 0.9-area crop, 1.0
+    without augmentation)."""
 
     model_config: Any
     graphdef: Any
-    weights: Any  # (trainable nnx.State, frozen nnx.State)
+    weights: Any  # tuple of nnx.States for nnx.merge(graphdef, *weights)
     statistics: Any  # evla_jax.data.statistics.DatasetStatistics
     tokenizer: Any
     crop_scale: float = 0.9
@@ -270,77 +272,46 @@ class VLAPolicy(_HostCall):
         return ChunkPrediction.from_policy_output(out, st["a_q01"], st["a_q99"], st["a_mask"])
 
 
-def _checkpoint_dir(path: str) -> str:
-    path = os.path.abspath(os.path.expanduser(path))
-    if not os.path.isdir(path):
-        raise FileNotFoundError(f"--checkpoint {path!r} is not a folder: pass a run's workdir or its "
-                                f"checkpoints/ folder")
-    sub = os.path.join(path, "checkpoints")
-    return sub if os.path.isdir(sub) else path
-
-
-def abstract_train_state(config):
-    """ShapeDtypeStructs (one device) of the TrainState train.py saves for `config`, and the graphdef."""
-    from flax import nnx
-
-    from evla_jax.training import trainer
-    from evla_jax.training.optimizer import OptimizerConfig, make_optimizer
-    from evla_jax.training.state import TrainState
-
-    mcfg = trainer.model_config_from(config)
-    filt = trainer.trainable_filter_for(mcfg)
-    tx = make_optimizer(OptimizerConfig(**dict(config.optim)))
-    init_rng, state_rng = jax.random.split(jax.random.PRNGKey(int(config.get("seed", 0))))
-
-    def init():
-        _, trainable, frozen = nnx.split(mcfg.create(init_rng), filt, ...)
-        return TrainState(step=jnp.zeros((), jnp.int32), trainable=trainable, frozen=frozen,
-                          opt_state=tx.init(trainable), rng=state_rng)
-
-    graphdef, _, _ = nnx.split(nnx.eval_shape(lambda: mcfg.create(init_rng)), filt, ...)
-    dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    abstract = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=dev),
-                                      jax.eval_shape(init))
-    return mcfg, graphdef, abstract
-
-
 def load_policy(checkpoint_dir: str, step: int | None = None, dataset: str | None = None,
-                render_size: int | None = None) -> VLAPolicy:
+                render_size: int | None = None, serving_layout: str = "fused") -> VLAPolicy:
     """The VLA saved by train.py in `checkpoint_dir` (a run's workdir or its checkpoints/ folder):
-    model config and weights, the dataset statistics (`dataset` picks one of several; default the
-    config's first dataset), the prompt tokenizer, the eval crop and the dataset's action mode."""
-    import ml_collections
+    model config and weights (training.checkpoints.restore_policy: weights only, no optimizer),
+    the dataset statistics (`dataset` picks one of several; default the config's first dataset),
+    the prompt tokenizer, the eval crop and the dataset's action mode.
 
+    serving_layout "fused" (default) runs the layout the exported artifact serves
+    (models/inference.py:prepare_inference: LoRA merged, layers unrolled, projections fused), so
+    what is evaluated is what is deployed; "as_trained" keeps the training layout."""
     from evla_jax.actions.tokenizer import get_tokenizer
     from evla_jax.data.augment import AugmentConfig
     from evla_jax.data.datasets import get_spec
     from evla_jax.data.statistics import load_statistics
-    from evla_jax.training.checkpoints import Checkpointer
+    from evla_jax.training.checkpoints import restore_policy
 
-    ckpt = Checkpointer(_checkpoint_dir(checkpoint_dir), async_save=False)
-    try:
-        meta = ckpt.restore_metadata(step)
-        config = ml_collections.ConfigDict(meta["config"])
-        table = load_statistics(meta["dataset_statistics"]) if meta["dataset_statistics"] else {}
-        if not table:
-            raise ValueError(f"checkpoint {ckpt.directory} holds no dataset statistics: it cannot "
-                             f"unnormalize actions; save with dataset_statistics= (train.py does)")
-        if dataset is None:
-            first = [d[0] for d in config.get("data", {}).get("datasets", []) if d]
-            dataset = first[0] if first and first[0] in table else min(table)
-        if dataset not in table:
-            raise KeyError(f"no statistics for dataset {dataset!r} in {ckpt.directory}; it has {sorted(table)}")
-        mcfg, graphdef, abstract = abstract_train_state(config)
-        state = ckpt.restore(abstract, step)["state"]
-    finally:
-        ckpt.close()
+    if serving_layout not in ("fused", "as_trained"):
+        raise ValueError(f"serving_layout={serving_layout!r}; use 'fused' (what export serves) or 'as_trained'")
+    mcfg, graphdef, params, meta = restore_policy(checkpoint_dir, step)
+    config = meta["config"]
+    table = load_statistics(meta["dataset_statistics"]) if meta["dataset_statistics"] else {}
+    if not table:
+        raise ValueError(f"checkpoint {meta['directory']} holds no dataset statistics: it cannot "
+                         f"unnormalize actions; save with dataset_statistics= (train.py does)")
+    if dataset is None:
+        first = [d[0] for d in (config.get("data") or {}).get("datasets", []) if d]
+        dataset = first[0] if first and first[0] in table else min(table)
+    if dataset not in table:
+        raise KeyError(f"no statistics for dataset {dataset!r} in {meta['directory']}; it has {sorted(table)}")
+    if serving_layout == "fused":
+        from evla_jax.models.inference import prepare_inference
+
+        mcfg, graphdef, params = prepare_inference(mcfg, params, unroll=True, fuse=True)
     try:
         mode = get_spec(dataset).action_mode
     except (KeyError, ValueError):
         mode = "delta"
-    augment = bool(config.get("data", {}).get("augment", True))
-    tok_path = config.get("model", {}).get("tokenizer")
-    return VLAPolicy(model_config=mcfg, graphdef=graphdef, weights=(state.trainable, state.frozen),
+    augment = bool((config.get("data") or {}).get("augment", True))
+    tok_path = (config.get("model") or {}).get("tokenizer")
+    return VLAPolicy(model_config=mcfg, graphdef=graphdef, weights=(params,),
                      statistics=table[dataset], tokenizer=get_tokenizer(tok_path),
                      crop_scale=AugmentConfig().crop_scale if augment else 1.0, action_mode=mode,
                      render_size=render_size, name=os.path.basename(os.path.normpath(checkpoint_dir)))

@@ -1,14 +1,9 @@
-"""Batch rollouts in the arm's twin, and `evaluate`, the one-call entry point train.py uses.
+"""Batch rollouts in the arm's twin: one batch of envs under one policy and its ensembler groups.
 
-  evaluate(policy, suite="in_distribution", ensembler="adahorizon", episodes_per_task=10,
-           num_envs=32, seed=7, out_dir=None, *, backend="auto", thresholds=None,
-           max_steps=None, videos=2, progress=True) -> dict
-      policy: evaluation.policy.Policy (load_policy(dir), ExpertPolicy(), ZeroPolicy());
-      suite: a sim suite name or its Table III alias ("in_distribution" = "real");
-      ensembler: a name, {"name": ..., **options}, or a list of them; thresholds: an AdaHorizon
-      grid (floats) evaluated in the same batches; out_dir: the run folder for the reports
-      (None: no files). Returns {"summary": markdown, "success_rate", "ci95", "per_cell",
-      "records", "run_dir"}; "per_cell" maps "suite/ensembler" to {"success", "episodes", "rate", "ci95"}.
+  run_batch(backend, policy, groups, task, task_id, keys, ...) -> BatchResult
+  episode_keys(seed, suite, task_index, episodes); resolve_suite(name); GENERALIZATION
+Sweeps over cells, tasks and seeds are sweep.py's; `evaluate`, the one-call entry point train.py
+uses, is in evaluation/__init__.py (above both, so this file imports neither).
 
 Two paths share control.py's queue / mask / ensembler logic:
   cpu  MuJoCo C envs (sim.cpu_env, one thread per core) stepped in NumPy, the policy + control
@@ -217,23 +212,3 @@ def run_batch(backend: str, *args, **kw) -> BatchResult:
     if backend == "mjx":
         return run_batch_mjx(*args, **kw)
     raise ValueError(f"backend {backend!r}: use 'cpu' (MuJoCo C), 'mjx' (one jitted scan) or 'auto'")
-
-
-def evaluate(policy, suite: str = "in_distribution", ensembler="adahorizon", episodes_per_task: int = 10,
-             num_envs: int = 32, seed: int = 7, out_dir: str | None = None, *, backend: str = "auto",
-             thresholds: Sequence[float] | None = None, max_steps: int | None = None,
-             videos: int = 2, progress: bool = True, tasks: Sequence[str] | None = None) -> dict:
-    """Evaluate `policy` on one suite with one or more ensemblers (see the module docstring)."""
-    from evla_jax.evaluation import report, sweep
-
-    ens = ensembler if isinstance(ensembler, (list, tuple)) else [ensembler]
-    cells = sweep.make_cells(ens, thresholds)
-    result = sweep.run_sweep(policy, [suite], cells, episodes_per_task=episodes_per_task, num_envs=num_envs,
-                             seeds=[seed], backend=backend, max_steps=max_steps, videos=videos,
-                             progress=progress, tasks=tasks)
-    run_dir = report.write_report(out_dir, result) if out_dir else None
-    table = report.summarize(result.records)
-    rates = [r for r in table.values()]
-    k, n = sum(r["success"] for r in rates), sum(r["episodes"] for r in rates)
-    return {"summary": report.markdown(result.records), "success_rate": k / max(n, 1),
-            "ci95": report.wilson(k, n), "per_cell": table, "records": result.records, "run_dir": run_dir}

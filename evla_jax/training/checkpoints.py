@@ -9,6 +9,11 @@ Each step folder holds:
 
 Restoring takes the abstract state WITH target shardings, so a checkpoint written on 8 devices
 restores onto 1 (or another mesh). Missing or corrupt checkpoints raise `CheckpointError`.
+
+`restore_policy(dir)` is the one way to get a trained policy's weights back (evaluation, export,
+the Hugging Face export): Orbax's partial restore of state/trainable and state/frozen only, so
+the optimizer state is neither built nor read. It needs the model code, never optax or the rest
+of evla_jax.training: evaluation and export import this module and nothing else from training.
 """
 
 from __future__ import annotations
@@ -144,3 +149,136 @@ class StopSignal:
     def __exit__(self, *exc):
         for sig, old in self._old.items():
             signal.signal(sig, old)
+
+
+# ----------------------------------------------------------------------------- a policy's weights
+
+PARAM_ITEMS = ("trainable", "frozen")  # the subtrees of the saved TrainState that hold the weights
+
+
+def checkpoint_dir(path: str) -> str:
+    """The folder of numbered step folders: `path` itself, or `path`/checkpoints (a run's workdir)."""
+    path = os.path.abspath(os.path.expanduser(os.fspath(path)))
+    if not os.path.isdir(path):
+        raise FileNotFoundError(f"checkpoint {path!r} is not a folder: pass a run's workdir or its "
+                                f"checkpoints/ folder")
+    sub = os.path.join(path, "checkpoints")
+    return sub if os.path.isdir(sub) else path
+
+
+def model_config_from(config) -> Any:
+    """The ModelConfig a run's config (ConfigDict or its saved JSON dict) describes."""
+    from evla_jax.models.config import get_model_config
+
+    model = config.get("model") or {}
+    if not model.get("size"):
+        raise CheckpointError("the checkpoint's config has no model.size: it was not written by "
+                              "train.py (which saves the run's config beside the weights)")
+    overrides = model.get("overrides") or {}
+    return get_model_config(model["size"], **dict(overrides))
+
+
+def _leaf_sharding(sharding):
+    """(model path, ShapeDtypeStruct) -> Sharding, from restore_policy's `sharding` argument."""
+    if sharding is None:
+        dev = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        return lambda path, x: dev
+    if isinstance(sharding, jax.sharding.Mesh):
+        sharding = jax.sharding.NamedSharding(sharding, jax.sharding.PartitionSpec())
+    if isinstance(sharding, jax.sharding.Sharding):
+        return lambda path, x: sharding
+    if callable(sharding):
+        return sharding
+    raise TypeError(f"sharding={sharding!r}: pass None (the first device), a Mesh (replicated on it), "
+                    f"a jax.sharding.Sharding, or a function (path, ShapeDtypeStruct) -> Sharding")
+
+
+def _path_key(path) -> tuple[str, ...]:
+    out = []
+    for k in path:
+        for attr in ("key", "name", "idx"):
+            if hasattr(k, attr):
+                out.append(str(getattr(k, attr)))
+                break
+        else:
+            out.append(str(k))
+    return tuple(out)
+
+
+def _check_against_saved(item: dict, state_dir: str) -> None:
+    """Every weight the model needs is in the checkpoint with its shape, and nothing else is there:
+    partial restore would otherwise skip unknown saved weights and hand back placeholders."""
+    from etils import epath
+
+    saved = ocp.PyTreeCheckpointHandler().metadata(epath.Path(state_dir)).tree
+    if not isinstance(saved, dict) or not all(k in saved for k in PARAM_ITEMS):
+        raise CheckpointError(f"{state_dir} holds no TrainState weights ({sorted(saved) if isinstance(saved, dict) else saved}); "
+                              f"it was not written by train.py")
+    have = {_path_key(p): x for p, x in jax.tree_util.tree_flatten_with_path({k: saved[k] for k in PARAM_ITEMS})[0]}
+    want = {_path_key(p): x for p, x in jax.tree_util.tree_flatten_with_path(item)[0]}
+    missing, extra = sorted(set(want) - set(have)), sorted(set(have) - set(want))
+    shape = [k for k in want if k in have and tuple(have[k].shape) != tuple(want[k].shape)]
+    if missing or extra or shape:
+        fmt = lambda ks: ", ".join("/".join(k) for k in ks[:4]) + (" ..." if len(ks) > 4 else "")  # noqa: E731
+        parts = ([f"it lacks {len(missing)} weights the model has ({fmt(missing)})"] if missing else []) + \
+                ([f"it holds {len(extra)} weights the model lacks ({fmt(extra)})"] if extra else []) + \
+                ([f"{len(shape)} shapes differ ({fmt(shape)}: saved {tuple(have[shape[0]].shape)}, model "
+                  f"{tuple(want[shape[0]].shape)})"] if shape else [])
+        raise CheckpointError(f"{state_dir} does not match the model its config describes: {'; '.join(parts)}. "
+                              f"Restore it with the evla_jax version that wrote it")
+
+
+def restore_policy(directory: str, step: int | None = None, *, sharding=None):
+    """A trained policy's weights: (model_config, graphdef, params, metadata).
+
+    directory: a run's workdir or its checkpoints/ folder; step: default the latest.
+    Only state/trainable and state/frozen are read (Orbax partial restore): no optimizer is
+    built and no optimizer state, rng or step is read. `nnx.merge(graphdef, params)` is the model
+    in its training layout (models/inference.py:prepare_inference gives the serving one).
+    sharding: where the weights go: None = the first device; a Mesh (replicated on it); a
+    jax.sharding.Sharding for every weight; or a function (path, ShapeDtypeStruct) -> Sharding,
+    path being the weight's key path in the model, e.g. ('language_model', 'embed_tokens', 'value').
+    The saved layout does not matter: a checkpoint written on 8 devices restores onto 1.
+    metadata: {"config", "dataset_statistics", "data", "example_batch"} as saved (JSON), plus
+    "step" (the step folder restored) and "directory" (the checkpoints folder).
+    """
+    from flax import nnx
+
+    from evla_jax.models.lora import trainable_filter
+
+    leaf_sharding = _leaf_sharding(sharding)
+    ckpt = Checkpointer(checkpoint_dir(directory), async_save=False)
+    try:
+        step = ckpt._resolve(step)
+        meta = ckpt.restore_metadata(step)
+        if not meta["config"]:
+            raise CheckpointError(f"checkpoint step {step} in {ckpt.directory} holds no config: it was "
+                                  f"not written by train.py, which saves the run's config with the weights")
+        mcfg = model_config_from(meta["config"])
+        abstract_model = nnx.eval_shape(lambda: mcfg.create(jax.random.PRNGKey(0)))
+        graphdef3, trainable, frozen = nnx.split(abstract_model, trainable_filter(mcfg), ...)
+        item = {"trainable": trainable, "frozen": frozen}
+        item = jax.tree_util.tree_map_with_path(
+            lambda p, x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=leaf_sharding(_path_key(p)[1:], x)),
+            item)
+        state_dir = os.path.join(ckpt.directory, str(step), "state")
+        if os.path.isdir(state_dir):
+            _check_against_saved(item, state_dir)
+        args = ocp.args.Composite(state=ocp.args.PyTreeRestore(
+            item=item, restore_args=ocp.checkpoint_utils.construct_restore_args(item), partial_restore=True))
+        try:
+            restored = ckpt.manager.restore(step, args=args)["state"]
+        except Exception as e:  # orbax raises many types for truncated/corrupt files
+            raise CheckpointError(
+                f"the weights of checkpoint step {step} in {ckpt.directory} could not be restored "
+                f"({type(e).__name__}: {e}); the step may be corrupt: delete its folder to fall back "
+                f"to the previous one") from e
+    finally:
+        ckpt.close()
+    unfilled = [p for p, x in jax.tree_util.tree_flatten_with_path(restored)[0] if not isinstance(x, jax.Array)]
+    if unfilled:
+        raise CheckpointError(f"checkpoint step {step} in {ckpt.directory} lacks "
+                              f"{'/'.join(_path_key(unfilled[0]))} (and {len(unfilled) - 1} more)")
+    graphdef, params = nnx.split(nnx.merge(graphdef3, restored["trainable"], restored["frozen"]))
+    meta = dict(meta, step=int(step), directory=ckpt.directory)
+    return mcfg, graphdef, params, meta

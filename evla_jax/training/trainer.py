@@ -20,7 +20,8 @@ import numpy as np
 
 from evla_jax.training import param_init
 from evla_jax.training import sharding as shd
-from evla_jax.training.checkpoints import Checkpointer, StopSignal, abstract_with_shardings
+from evla_jax.training.checkpoints import (Checkpointer, StopSignal, abstract_with_shardings,
+                                           model_config_from)
 from evla_jax.training.loss import LossConfig
 from evla_jax.training.optimizer import OptimizerConfig, make_optimizer
 from evla_jax.training.state import TrainState, make_train_step
@@ -35,13 +36,6 @@ class Built:
     mesh: Any
     tx: Any
     step_fn: Callable
-
-
-def model_config_from(config) -> Any:
-    from evla_jax.models.config import get_model_config
-
-    overrides = dict(config.model.overrides) if config.model.get("overrides") else {}
-    return get_model_config(config.model.size, **overrides)
 
 
 def trainable_filter_for(mcfg):

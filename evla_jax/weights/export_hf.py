@@ -205,27 +205,13 @@ def export_checkpoint(ckpt_dir: str, out_dir: str, **kw) -> dict:
 
 def export_run(run_dir: str, out_dir: str, step: Optional[int] = None, **kw) -> dict:
     """Export a train.py run (its workdir or checkpoints/ folder; default the latest step)."""
-    import ml_collections
+    from evla_jax.training.checkpoints import restore_policy
 
-    from evla_jax.evaluation.policy import abstract_train_state
-    from evla_jax.training.checkpoints import Checkpointer
-
-    path = os.path.abspath(os.path.expanduser(run_dir))
-    if os.path.isdir(os.path.join(path, "checkpoints")):
-        path = os.path.join(path, "checkpoints")
-    ckpt = Checkpointer(path, async_save=False)
-    try:
-        meta = ckpt.restore_metadata(step)
-        config = ml_collections.ConfigDict(meta["config"])
-        cfg, _, abstract = abstract_train_state(config)
-        state = ckpt.restore(abstract, step)["state"]
-    finally:
-        ckpt.close()
-    tok = config.get("model", {}).get("tokenizer")
+    cfg, _, params, meta = restore_policy(run_dir, step)  # weights only: no optimizer state read
+    tok = (meta["config"].get("model") or {}).get("tokenizer")
     tok = tok if isinstance(tok, str) and os.path.isfile(tok) else None
-    return export_hf(out_dir, nnx.merge_state(state.trainable, state.frozen), cfg,
-                     dataset_statistics=meta["dataset_statistics"] or None, tokenizer=tok,
-                     step=int(state.step), **kw)
+    return export_hf(out_dir, params, cfg, dataset_statistics=meta["dataset_statistics"] or None,
+                     tokenizer=tok, step=meta["step"], **kw)
 
 
 def main(argv=None) -> int:

@@ -5,6 +5,7 @@ is given; zeros give 0%."""
 import numpy as np
 import pytest
 
+from evla_jax import evaluation
 from evla_jax.evaluation import policy as P
 from evla_jax.evaluation import rollout
 from evla_jax.sim import cpu_env
@@ -32,8 +33,8 @@ def _expert_alone(task, keys):
 def test_expert_actions_give_the_experts_episodes():
     E = 3
     cells = ["ar", "adahorizon", "cont", "act_temporal"]
-    out = rollout.evaluate(P.ExpertPolicy(), "in_distribution", cells, episodes_per_task=E, num_envs=12,
-                           seed=3, tasks=[TASK], backend="cpu", progress=False)
+    out = evaluation.evaluate(P.ExpertPolicy(), "in_distribution", cells, episodes_per_task=E, num_envs=12,
+                              seed=3, tasks=[TASK], backend="cpu", progress=False)
     task = sim_tasks.get_task(f"real/{TASK}")
     ref_s, ref_len = _expert_alone(task, rollout.episode_keys(3, "real", 0, np.arange(E)))
     assert ref_s.any(), "the reference expert should succeed somewhere for this test to mean anything"
@@ -52,8 +53,8 @@ def test_expert_actions_give_the_experts_episodes():
 
 
 def test_zero_actions_never_succeed():
-    out = rollout.evaluate(P.ZeroPolicy(), "in_distribution", ["ar", "adahorizon"], episodes_per_task=3,
-                           num_envs=6, seed=0, tasks=[TASK], backend="cpu", progress=False)
+    out = evaluation.evaluate(P.ZeroPolicy(), "in_distribution", ["ar", "adahorizon"], episodes_per_task=3,
+                              num_envs=6, seed=0, tasks=[TASK], backend="cpu", progress=False)
     assert out["success_rate"] == 0.0 and len(out["records"]) == 6
     assert all(r["length"] == r["max_steps"] for r in out["records"])
     lo, hi = out["ci95"]
@@ -62,9 +63,9 @@ def test_zero_actions_never_succeed():
 
 def test_bad_arguments():
     with pytest.raises(ValueError, match="suite"):
-        rollout.evaluate(P.ZeroPolicy(), "nowhere", "ar", progress=False)
+        evaluation.evaluate(P.ZeroPolicy(), "nowhere", "ar", progress=False)
     with pytest.raises(ValueError, match="unknown ensembler"):
-        rollout.evaluate(P.ZeroPolicy(), "in_distribution", "act", progress=False)
+        evaluation.evaluate(P.ZeroPolicy(), "in_distribution", "act", progress=False)
     with pytest.raises(ValueError, match="backend"):
-        rollout.evaluate(P.ZeroPolicy(), "in_distribution", "ar", backend="gpu", episodes_per_task=1,
-                         num_envs=1, tasks=[TASK], max_steps=2, progress=False)
+        evaluation.evaluate(P.ZeroPolicy(), "in_distribution", "ar", backend="gpu", episodes_per_task=1,
+                            num_envs=1, tasks=[TASK], max_steps=2, progress=False)

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from evla_jax import evaluation
 from evla_jax.actions.ensemblers import ChunkPrediction, get_ensembler
 from evla_jax.evaluation import control, rollout
 from evla_jax.sim import tasks as sim_tasks
@@ -128,8 +129,8 @@ def test_mjx_env_expert_replay():
     from evla_jax.evaluation import policy as P
 
     pol = P.ExpertPolicy()
-    out = rollout.evaluate(pol, "in_distribution", ["ar", "adahorizon"], episodes_per_task=2, num_envs=4,
-                           tasks=["pick_block_away"], backend="mjx", videos=0, progress=False)
+    out = evaluation.evaluate(pol, "in_distribution", ["ar", "adahorizon"], episodes_per_task=2, num_envs=4,
+                              tasks=["pick_block_away"], backend="mjx", videos=0, progress=False)
     recs = out["records"]  # rows of the one batch, cell-major: ar e0, ar e1, adahorizon e0, e1
     assert len(recs) == 4 and pol.last_success.any()
     np.testing.assert_array_equal([r["success"] for r in recs], pol.last_success)
