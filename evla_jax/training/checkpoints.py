@@ -205,25 +205,30 @@ def _path_key(path) -> tuple[str, ...]:
     return tuple(out)
 
 
-def _check_against_saved(item: dict, state_dir: str) -> None:
-    """Every weight the model needs is in the checkpoint with its shape, and nothing else is there:
-    partial restore would otherwise skip unknown saved weights and hand back placeholders."""
-    from etils import epath
+def _saved_weight_paths(state_dir: str) -> set[tuple[str, ...]] | None:
+    """Key paths under trainable/ and frozen/ from Orbax's tree metadata file (JSON; no array is
+    opened: Orbax's own metadata() opens every array, the optimizer's included). None if unreadable."""
+    try:
+        with open(os.path.join(state_dir, "_METADATA")) as f:
+            tree = json.load(f)["tree_metadata"]
+        paths = {tuple(str(k["key"]) for k in v["key_metadata"]) for v in tree.values()}
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return {p for p in paths if len(p) > 1 and p[0] in PARAM_ITEMS}  # ('frozen',): an empty State
 
-    saved = ocp.PyTreeCheckpointHandler().metadata(epath.Path(state_dir)).tree
-    if not isinstance(saved, dict) or not all(k in saved for k in PARAM_ITEMS):
-        raise CheckpointError(f"{state_dir} holds no TrainState weights ({sorted(saved) if isinstance(saved, dict) else saved}); "
-                              f"it was not written by train.py")
-    have = {_path_key(p): x for p, x in jax.tree_util.tree_flatten_with_path({k: saved[k] for k in PARAM_ITEMS})[0]}
-    want = {_path_key(p): x for p, x in jax.tree_util.tree_flatten_with_path(item)[0]}
-    missing, extra = sorted(set(want) - set(have)), sorted(set(have) - set(want))
-    shape = [k for k in want if k in have and tuple(have[k].shape) != tuple(want[k].shape)]
-    if missing or extra or shape:
+
+def _check_against_saved(item: dict, state_dir: str) -> None:
+    """Every weight the model needs is in the checkpoint and nothing else is: partial restore would
+    otherwise skip saved weights the model lacks. Shapes are checked by Orbax on restore."""
+    have = _saved_weight_paths(state_dir)
+    if have is None:
+        return
+    want = {_path_key(p) for p, _ in jax.tree_util.tree_flatten_with_path(item)[0]}
+    missing, extra = sorted(want - have), sorted(have - want)
+    if missing or extra:
         fmt = lambda ks: ", ".join("/".join(k) for k in ks[:4]) + (" ..." if len(ks) > 4 else "")  # noqa: E731
         parts = ([f"it lacks {len(missing)} weights the model has ({fmt(missing)})"] if missing else []) + \
-                ([f"it holds {len(extra)} weights the model lacks ({fmt(extra)})"] if extra else []) + \
-                ([f"{len(shape)} shapes differ ({fmt(shape)}: saved {tuple(have[shape[0]].shape)}, model "
-                  f"{tuple(want[shape[0]].shape)})"] if shape else [])
+                ([f"it holds {len(extra)} weights the model lacks ({fmt(extra)})"] if extra else [])
         raise CheckpointError(f"{state_dir} does not match the model its config describes: {'; '.join(parts)}. "
                               f"Restore it with the evla_jax version that wrote it")
 
