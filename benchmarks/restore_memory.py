@@ -2,8 +2,8 @@
 (optimizer built, AdamW moments read; what evaluation and export did before issue 20) against
 training.checkpoints.restore_policy (Orbax partial restore of the weights only).
 
-  python benchmarks/restore_memory.py                       # small model (configs/sim.py), CPU
-  python benchmarks/restore_memory.py --config-variant tiny --size debug    # seconds
+  python benchmarks/restore_memory.py                       # the `small` model (configs/sim.py:gpu), CPU
+  python benchmarks/restore_memory.py --config-variant debug --repeats 1    # the debug model: a rehearsal
   python benchmarks/restore_memory.py --platform gpu        # the same on the GPU host
 
 It writes one train.py-style checkpoint (random weights, random AdamW moments of the trainable
@@ -80,7 +80,7 @@ print("RESULT" + json.dumps({"method": method, "base_mib": base, "peak_mib": rss
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--platform", choices=["cpu", "gpu"], default="cpu")
-    p.add_argument("--config-variant", default="cpu", help="configs/sim.py variant (cpu: the small model)")
+    p.add_argument("--config-variant", default="gpu", help="configs/sim.py variant (gpu: the small model)")
     p.add_argument("--size", default=None, help="override the config's model.size (e.g. debug)")
     p.add_argument("--repeats", type=int, default=2, help="fresh processes per method")
     p.add_argument("--dir", default=None, help="where the checkpoint goes (default: a temp folder, removed)")
