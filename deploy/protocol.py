@@ -234,7 +234,18 @@ def parse_status(data: bytes) -> ArmStatus:
         raise ArmLinkError(f"STATUS reply carries {len(data)} bytes after the status, expected 34")
     mode, mask, flags, up, age, *counters = struct.unpack_from("<BBBIH5H", data)
     outputs = struct.unpack_from(f"<{N_CHANNELS}H", data, 19)
+    if mode not in Mode._value2member_map_:
+        raise ArmLinkError(f"STATUS reply reports mode {mode}, not one of {[m.value for m in Mode]}: "
+                           "flash firmware that matches this host")
     return ArmStatus(Mode(mode), mask, flags, up, age, *counters, outputs, data[33])
+
+
+def _reply_data(ack: Ack, n: int) -> bytes:
+    """The ack's data after the status byte, checked to hold at least `n` bytes."""
+    if len(ack.data) < n:
+        raise ArmLinkError(f"{_name(ack.type)} ack seq {ack.seq} carries {len(ack.data)} bytes after "
+                           f"the status, expected {n}: flash firmware that matches this host")
+    return ack.data
 
 
 class SerialLike(Protocol):
@@ -329,6 +340,10 @@ class ArmLink:
                                       "limits back to defaults; send them again")
                 if reply.type != (ACK | type_) or reply.seq != seq or not reply.payload:
                     continue
+                if reply.payload[0] not in Status._value2member_map_:
+                    raise ArmLinkError(f"{_name(reply.type)} ack seq {seq} has unknown status byte "
+                                       f"{reply.payload[0]:#04x} (known: {[s.value for s in Status]}): "
+                                       "flash firmware that matches this host")
                 ack = Ack(reply.type, seq, Status(reply.payload[0]), reply.payload[1:])
                 if ack.status == Status.CRC_ERROR:
                     break  # corrupted on the way: send it again
@@ -339,16 +354,16 @@ class ArmLink:
                          f"{self.retries + 1} tries of {self.timeout} s")
 
     def ping(self) -> PingInfo:
-        d = self.request(Msg.PING).data
+        d = _reply_data(self.request(Msg.PING), 7)
         return PingInfo(d[0], d[1], d[2], *struct.unpack_from("<HH", d, 3))
 
     def set_targets(self, pulses_us: Sequence[int]) -> int:
         """Send 7 pulse widths (us, 0 = off); returns the mask of channels the arm clamped."""
-        return self.request(Msg.SET_TARGETS, pack_targets(pulses_us)).data[0]
+        return _reply_data(self.request(Msg.SET_TARGETS, pack_targets(pulses_us)), 1)[0]
 
     def set_limits(self, limits: Sequence[ChannelLimit]) -> int:
         """Set per-channel min/max/slew; returns the mask of current targets that got clamped."""
-        return self.request(Msg.SET_LIMITS, pack_limits(limits)).data[0]
+        return _reply_data(self.request(Msg.SET_LIMITS, pack_limits(limits)), 1)[0]
 
     def relax(self, mask: int | None = None) -> None:
         """Turn channels off at once (all when mask is None)."""
@@ -364,4 +379,4 @@ class ArmLink:
         if not 20_000_000 <= osc_hz <= 30_000_000:
             raise ValueError(f"oscillator {osc_hz} Hz outside 20-30 MHz: measure it "
                              "(real ones run 23-27 MHz)")
-        return self.request(Msg.SET_OSC, struct.pack("<I", osc_hz)).data[0]
+        return _reply_data(self.request(Msg.SET_OSC, struct.pack("<I", osc_hz)), 1)[0]

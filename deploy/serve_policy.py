@@ -120,7 +120,12 @@ class PolicyServer:
 
     def serve_forever(self):
         self.start()
-        self._thread.join()
+        self.wait()
+
+    def wait(self):
+        """Block until `stop()` (from another thread) or Ctrl-C."""
+        while self._thread is not None and self._thread.is_alive():
+            self._thread.join(timeout=0.5)  # a timed join lets Ctrl-C through
 
     def stop(self):
         if self._server is not None:
@@ -207,10 +212,12 @@ def main(argv=None) -> int:
     policy = ExportedPolicy.load(a.policy)
     info = {"input_size": policy.input_size, "action_mode": policy.action_mode,
             "chunk_len": policy.chunk_len, "name": f"{policy.manifest['model']['name']} {policy.ensembler}"}
-    server = PolicyServer(policy.session, info, token, a.host, a.port)
-    print(f"serving {a.policy} on ws://{a.host}:{a.port}" + (f"\ntoken: {token}" if generated else ""))
+    server = PolicyServer(policy.session, info, token, a.host, a.port).start()
+    # server.port is the bound one: with --port=0 the OS picked it, and clients need to know it
+    print(f"serving {a.policy} on ws://{a.host}:{server.port}" + (f"\ntoken: {token}" if generated else ""),
+          flush=True)
     try:
-        server.serve_forever()
+        server.wait()
     except KeyboardInterrupt:
         server.stop()
     return 0

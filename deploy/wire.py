@@ -11,6 +11,7 @@ code); sizes and offsets are checked against the frame before any array is built
 from __future__ import annotations
 
 import json
+import math
 import struct
 
 import numpy as np
@@ -67,7 +68,8 @@ def decode(frame: bytes) -> tuple[dict, dict]:
             raise WireError(f"array {name!r}: bad spec {spec}") from None
         if dtype not in DTYPES:
             raise WireError(f"array {name!r}: dtype {dtype!r} not allowed")
-        if any(s < 0 for s in shape) or int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize != nbytes:
+        # Python integers: a product in int64 can wrap ([2**32, 2**32] -> 0) and pass the check.
+        if any(s < 0 for s in shape) or math.prod(shape) * np.dtype(dtype).itemsize != nbytes:
             raise WireError(f"array {name!r}: shape {shape} and nbytes {nbytes} disagree")
         if off < 0 or off + nbytes > len(body):
             raise WireError(f"array {name!r}: bytes {off}..{off + nbytes} run past the frame")
