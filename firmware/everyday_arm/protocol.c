@@ -3,6 +3,8 @@
  * firmware (see protocol.h).  Pure C99: no Arduino headers, no clock, no I/O, so the host's gcc
  * builds it for the pytest suite exactly as avr-gcc builds it for the Uno.  Nothing here may
  * move an output except a frame that passed its CRC, the slew step, or a timeout that relaxes.
+ * Only a well-formed frame of a known type (CRC, type and length all right) is a sign of life for
+ * the hold/relax timers; outputs never move faster than the slew limit, also when limits narrow.
  */
 #include "protocol.h"
 
@@ -181,20 +183,19 @@ static void relax(evla_core *c, uint8_t mask)
     c->dirty = 1;
 }
 
-/* Clamp every target (and output) into the limits; returns the mask of targets that moved. */
+/* Clamp every target into the limits; returns the mask of targets that moved.  Outputs are left
+ * where they are: the slew step brings them into the new range at the slew limit (a jump of,
+ * say, 2400 -> 1200 us in one tick would slam the servo). */
 static uint8_t reclamp(evla_core *c)
 {
     uint8_t mask = 0;
     for (uint8_t ch = 0; ch < EVLA_CHANNELS; ch++) {
-        uint16_t lo = c->min_us[ch], hi = c->max_us[ch];
         if (c->target_us[ch]) {
-            uint16_t t = clamp16(c->target_us[ch], lo, hi);
+            uint16_t t = clamp16(c->target_us[ch], c->min_us[ch], c->max_us[ch]);
             if (t != c->target_us[ch])
                 mask |= (uint8_t)(1u << ch);
             c->target_us[ch] = t;
         }
-        if (c->output_us[ch])
-            c->output_us[ch] = c->last_us[ch] = clamp16(c->output_us[ch], lo, hi);
     }
     return mask;
 }
@@ -258,6 +259,14 @@ static void on_status(evla_core *c, uint8_t seq, uint32_t now_ms, uint32_t prev_
     ack(c, EVLA_MSG_STATUS, seq, r, (uint8_t)(w - r));
 }
 
+/* A well-formed frame of a known type arrived: the host is alive (feeds the hold/relax timers). */
+static void alive(evla_core *c, uint32_t now_ms)
+{
+    c->rx_frames++;
+    c->last_valid_ms = now_ms;
+    c->held = 0;
+}
+
 static void handle_frame(evla_core *c, uint32_t now_ms)
 {
     uint8_t *f = c->rx_buf;
@@ -278,18 +287,17 @@ static void handle_frame(evla_core *c, uint32_t now_ms)
         return;
     }
     uint32_t prev_valid_ms = c->last_valid_ms;
-    c->rx_frames++;
-    c->last_valid_ms = now_ms;
-    c->held = 0;
     switch (type) {
     case EVLA_MSG_SET_TARGETS:
         if (plen != 2 * EVLA_CHANNELS)
             break;
+        alive(c, now_ms);
         on_set_targets(c, seq, p);
         return;
     case EVLA_MSG_PING:
         if (plen != 0)
             break;
+        alive(c, now_ms);
         {
             uint8_t r[8] = {EVLA_OK, EVLA_PROTOCOL_VERSION, EVLA_CHANNELS, EVLA_TICK_MS};
             wr16(wr16(r + 4, EVLA_HOLD_MS), EVLA_RELAX_MS);
@@ -299,22 +307,26 @@ static void handle_frame(evla_core *c, uint32_t now_ms)
     case EVLA_MSG_RELAX:
         if (plen > 1)
             break;
+        alive(c, now_ms);
         relax(c, plen ? (uint8_t)(p[0] & 0x7F) : 0x7F);
         ack_status(c, type, seq, EVLA_OK);
         return;
     case EVLA_MSG_STATUS:
         if (plen != 0)
             break;
+        alive(c, now_ms);
         on_status(c, seq, now_ms, prev_valid_ms);
         return;
     case EVLA_MSG_SET_LIMITS:
         if (plen != 6 * EVLA_CHANNELS)
             break;
+        alive(c, now_ms);
         on_set_limits(c, seq, p);
         return;
     case EVLA_MSG_SET_OSC:
         if (plen != 4)
             break;
+        alive(c, now_ms);
         {
             uint32_t osc = rd16(p) | ((uint32_t)rd16(p + 2) << 16);
             if (osc < EVLA_MIN_OSC_HZ || osc > EVLA_MAX_OSC_HZ) {
@@ -360,8 +372,9 @@ static void slew_step(evla_core *c)
             c->output_us[ch] = 0;
             continue;
         }
-        if (o == 0) /* energising: resume from the last pulse sent; the first since boot jumps */
-            o = c->last_us[ch] ? clamp16(c->last_us[ch], c->min_us[ch], c->max_us[ch]) : t;
+        if (o == 0) /* energising: resume from the last pulse sent (then slew, even into narrower
+                     * limits: it is inside the hard bounds); the first since boot jumps */
+            o = c->last_us[ch] ? c->last_us[ch] : t;
         uint16_t s = c->slew_us[ch];
         if (t > o)
             o = (uint16_t)(t - o > s ? o + s : t);
@@ -378,8 +391,12 @@ uint8_t evla_update(evla_core *c, uint32_t now_ms)
         if (age >= EVLA_RELAX_MS) {
             relax(c, 0x7F);
         } else if (age >= EVLA_HOLD_MS && !c->held) {
-            for (uint8_t ch = 0; ch < EVLA_CHANNELS; ch++)
-                c->target_us[ch] = c->output_us[ch];
+            /* Freeze where the outputs are; one still slewing into narrowed limits (SET_LIMITS)
+             * goes on to their nearest edge at the slew limit rather than stopping outside them. */
+            for (uint8_t ch = 0; ch < EVLA_CHANNELS; ch++) {
+                uint16_t o = c->output_us[ch];
+                c->target_us[ch] = o ? clamp16(o, c->min_us[ch], c->max_us[ch]) : 0;
+            }
             c->held = 1;
         }
     }

@@ -123,13 +123,79 @@ def test_bad_limits_are_refused_whole(make_core, bad):
     assert list(core.s.min_us) == [1000] * 7 and list(core.s.max_us) == [2000] * 7
 
 
-def test_narrower_limits_clamp_targets_and_outputs_at_once(make_core):
+def test_narrower_limits_clamp_targets_at_once_and_outputs_under_the_slew_limit(make_core):
     core = make_core()
     energize(core, [1900, 1500, 1500, 1500, 1500, 1500, 600])
     narrow = [hp.ChannelLimit(1000, 1800, 25)] + WIDE[1:6] + [hp.ChannelLimit(700, 2000, 25)]
-    status, data = ack(core, hp.Msg.SET_LIMITS, hp.pack_limits(narrow), now=5)
+    status, data = ack(core, hp.Msg.SET_LIMITS, hp.pack_limits(narrow), now=20)
     assert status == hp.Status.CLAMPED and data == bytes([0b1000001])
-    assert core.outputs[0] == 1800 and core.outputs[6] == 700
+    assert core.targets[0] == 1800 and core.targets[6] == 700
+    seen = []
+    for t in range(21, 140):
+        core.run(t)
+        if core.outputs != (seen[-1] if seen else None):
+            seen.append(core.outputs)
+    # 100 us to go at 25 us a tick: 4 ticks (40, 60, 80, 100), not one jump
+    assert [o[0] for o in seen] == [1900, 1875, 1850, 1825, 1800]
+    assert [o[6] for o in seen] == [600, 625, 650, 675, 700]
+
+
+def test_narrowing_2400_to_1200_takes_one_slew_step_a_tick(make_core):
+    core = make_core()
+    energize(core, [2400] * 7)
+    ack(core, hp.Msg.SET_LIMITS, hp.pack_limits([hp.ChannelLimit(500, 1200, 25)] * 7), now=20)
+    outs = []
+    for t in range(40, 40 + 20 * 50, 20):  # a keep-alive every tick, so no hold comes in between
+        ack(core, hp.Msg.PING, now=t - 1)
+        core.run(t)
+        outs.append(core.outputs[0])
+    expected = [max(2400 - 25 * k, 1200) for k in range(1, 51)]  # (2400 - 1200) / 25 = 48 ticks
+    assert outs == expected and core.outputs == [1200] * 7
+
+
+def test_a_hold_while_slewing_into_narrowed_limits_stops_at_their_edge(make_core):
+    core = make_core()
+    energize(core, [2400] * 7)
+    ack(core, hp.Msg.SET_LIMITS, hp.pack_limits([hp.ChannelLimit(500, 1200, 25)] * 7), now=20)
+    core.run(220)  # the last valid frame was at 20: hold, with outputs still above 1200
+    assert core.mode() == hp.Mode.HOLDING and core.outputs[0] == 2400 - 25 * 10
+    assert core.targets == [1200] * 7  # not frozen outside the limits the host asked for
+    core.run(1400)
+    assert core.outputs == [1200] * 7
+
+
+def test_re_energising_after_narrowing_slews_from_the_last_pulse(make_core):
+    core = make_core()
+    energize(core, [2400] * 7)
+    ack(core, hp.Msg.RELAX, now=21)
+    assert core.outputs == [0] * 7
+    ack(core, hp.Msg.SET_LIMITS, hp.pack_limits([hp.ChannelLimit(500, 1200, 25)] * 7), now=22)
+    ack(core, hp.Msg.SET_TARGETS, targets(*[1100] * 7), now=23)
+    core.run(40)
+    assert core.outputs == [2375] * 7  # one step from where the servo was left, not a jump
+
+
+@pytest.mark.parametrize("type_,payload", [
+    (0x33, b""),  # unknown type
+    (0x7F, b"\x01\x02"),
+    (hp.Msg.SET_TARGETS, targets(*[1500] * 7)[:-1]),  # known types, wrong length
+    (hp.Msg.PING, b"\x00"),
+    (hp.Msg.SET_LIMITS, b""),
+])
+def test_only_a_well_formed_frame_of_a_known_type_feeds_the_watchdog(make_core, type_, payload):
+    core = make_core()
+    energize(core, [1000] * 7)
+    ack(core, hp.Msg.SET_TARGETS, targets(*[2000] * 7), now=20)  # the last well-formed frame
+    for t in range(60, 2020, 40):  # good CRC every 40 ms, but not a message the arm understands
+        core.run(t)
+        assert ack(core, type_, payload, now=t)[0] in (hp.Status.UNKNOWN_TYPE, hp.Status.BAD_LENGTH)
+        if t == 220:
+            assert core.mode() == hp.Mode.HOLDING
+    core.run(2019)
+    assert core.outputs == [1000 + 25 * 9] * 7  # held since 220 (ticks 40..200 moved it)
+    core.run(2020)
+    assert core.outputs == [0] * 7 and core.mode() == hp.Mode.RELAXED  # relax 2 s after the frame
+    assert core.s.rx_frames == 3  # limits, targets (energize) and the last targets only
 
 
 def test_slew_moves_one_step_per_tick(make_core):

@@ -251,3 +251,52 @@ def test_watchdog_armed_and_ram_fits_the_uno(sim, sketch):
     peak_stack, wdtcsr = int(fields[5]), int(fields[6], 16)
     assert wdtcsr & 0x08 and (wdtcsr & 0x07) | ((wdtcsr >> 2) & 0x08) == 4  # WDE, 250 ms (WDP = 4)
     assert 0 < peak_stack and sketch.ram_bytes + peak_stack <= 2048 - 256  # keep 256 B spare
+
+
+def test_only_well_formed_frames_of_known_types_keep_the_arm_alive(sim, link):
+    """Good-CRC frames the arm cannot use (unknown type, wrong length) keep coming every 50 ms
+    after the last SET_TARGETS; they are answered but are no sign of life: hold at 200 ms and
+    relax at 2 s after that SET_TARGETS, as in silence."""
+    settle(sim, link, [1500] * 7)
+    mark = sim.mark()
+    link.set_targets([2400] * 7)  # the last well-formed frame: its delimiter is the first RXD below
+    junk = [hp.encode_frame(0x33, 1), hp.encode_frame(hp.Msg.SET_TARGETS, 2, bytes(13)),
+            hp.encode_frame(hp.Msg.PING, 3, b"\x00"), hp.encode_frame(hp.Msg.STATUS, 4, b"\x01\x02")]
+    decoder, replies, k = hp.FrameDecoder(), [], 0
+    deadline = time.monotonic() + 20
+    while not any(p.pulses() == [None] * 7 for p in sim.pca(mark)):
+        rx = sim.since(mark, "RXD")
+        log = sim.pca(mark)
+        assert time.monotonic() < deadline and not (rx and log and log[-1].t_us - int(rx[0].split()[1])
+                                                     > 3_000_000), "no relax: the junk fed the watchdog"
+        link.port.write(junk[k % len(junk)])
+        k += 1
+        replies += decoder.feed(link.port.read(256))
+        time.sleep(0.05)
+    last_valid = int(sim.since(mark, "RXD")[0].split()[1])
+    log = sim.pca(mark)
+    off = [p for p in log if p.pulses() == [None] * 7]
+    moving = [p for p in log if p.t_us < off[0].t_us]
+    assert k >= 20 and {r.payload[0] for r in replies} <= {hp.Status.UNKNOWN_TYPE, hp.Status.BAD_LENGTH}
+    assert replies, "the arm did not answer the junk"
+    assert 1_998_000 <= off[0].t_us - last_valid <= 2_005_000, (off[0].t_us, last_valid)
+    steps = [p for a, p in zip(moving, moving[1:]) if p.pulses() != a.pulses()]
+    assert steps[-1].t_us - last_valid <= 200_000 + 20_000  # held: no step after 200 ms + a tick
+
+
+def test_narrowed_limits_are_reached_under_the_slew_limit(sim, link):
+    """2400 us, then SET_LIMITS max 1200: the PCA9685 registers ramp down 20 us a tick (60 ticks)
+    instead of jumping 1200 us in one."""
+    start = settle(sim, link, [2400] * 7)
+    mark = sim.mark()
+    narrow = [hp.ChannelLimit(500, 1200, 20)] * 7
+    assert link.set_limits(narrow) == 0b1111111  # every target clamped into the new range
+    want = [counts(1200)] * 7
+    until(lambda: (log := sim.pca(mark)) and log[-1].pulses() == want, lambda: link.set_targets([2400] * 7))
+    ramp = [p.pulses() for p in sim.pca(mark)]
+    step = counts(20) + 1
+    prev = start.pulses()
+    for pulses in ramp:
+        assert all(abs(a - b) <= step for a, b in zip(pulses, prev)), (prev, pulses)
+        prev = pulses
+    assert len({tuple(p) for p in ramp}) >= (2400 - 1200) // 20
