@@ -3,7 +3,8 @@
     python -m evla_jax.export --checkpoint=runs/sim/checkpoints --out=exports/sim
     python -m evla_jax.export --checkpoint=DIR --out=DIR --ensembler=act_temporal --dataset=NAME
 
-The folder (written atomically: a temporary sibling folder, then one rename):
+The folder (written atomically: a temporary sibling folder, then one rename; a killed export's
+folder is removed by the next export to the same --out):
   policy_step.jaxexport   StableHLO of  preprocessing -> policy forward -> unnormalization ->
                           ensembler step, for platforms cpu and cuda, symbolic batch "b";
                           the weights are its first argument, never baked in
@@ -37,12 +38,13 @@ import json
 import os
 import shutil
 import sys
-import uuid
 from typing import Any, Mapping, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from evla_jax import atomic
 
 FORMAT_VERSION = 1
 STEP_FILE = "policy_step.jaxexport"
@@ -70,7 +72,9 @@ def select_statistics(statistics: Mapping, dataset: Optional[str] = None) -> tup
                              f"(OpenVLA's unnorm_key) to choose the one to unnormalize with")
         dataset = next(iter(statistics))
     if dataset not in statistics:
-        raise KeyError(f"no statistics for dataset {dataset!r}; there are {sorted(statistics)}")
+        raise KeyError(f"no statistics for dataset {dataset!r}; the checkpoint's statistics hold "
+                       f"{sorted(statistics)}: pass --dataset=one of those, or export a checkpoint "
+                       f"trained on {dataset!r}")
     entry = statistics[dataset]
     if "action" not in entry or not {"q01", "q99"} <= set(entry["action"]):
         raise KeyError(f"statistics of {dataset!r} lack action q01/q99 (OpenVLA's BOUNDS_Q99 layout)")
@@ -261,7 +265,8 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
 
     parent = os.path.dirname(out_dir)
     os.makedirs(parent, exist_ok=True)
-    tmp = os.path.join(parent, f".{os.path.basename(out_dir)}.tmp-{uuid.uuid4().hex[:8]}")
+    atomic.remove_stale(out_dir)  # what a killed export left: the rerun starts clean
+    tmp = atomic.tmp_sibling(out_dir)
     os.makedirs(tmp)
     try:
         with open(os.path.join(tmp, STEP_FILE), "wb") as f:

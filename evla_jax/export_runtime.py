@@ -59,6 +59,49 @@ def _sha256(path: str) -> str:
     return h.hexdigest()
 
 
+# What every manifest must hold (export.py writes them all), checked before anything is trusted:
+# a manifest that lists no files would otherwise verify nothing.
+_REQUIRED = {"format": int, "platforms": list, "files": dict, "model": dict, "policy": dict,
+             "params": dict, "tokenizer": dict}
+_REQUIRED_FILES = ("policy_step.jaxexport", "policy_init.jaxexport", "params.safetensors",
+                   "dataset_statistics.json")
+
+
+def _read_manifest(directory: str, path: str) -> dict:
+    fix = f"re-export the policy (python -m evla_jax.export --checkpoint=RUN --out={directory} --overwrite)"
+    try:
+        with open(path, encoding="utf-8") as f:
+            manifest = json.load(f)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ExportError(f"{path} is not valid JSON ({e}): the manifest is corrupt or truncated; {fix}") from None
+    if not isinstance(manifest, dict):
+        raise ExportError(f"{path} holds a JSON {type(manifest).__name__}, not an object: corrupt manifest; {fix}")
+    if manifest.get("format") != FORMAT_VERSION:  # another layout: its keys may differ
+        raise ExportError(f"{directory}: export format {manifest.get('format')!r}, this loader reads "
+                          f"{FORMAT_VERSION}; re-export the checkpoint with this version of evla_jax")
+    wrong = [f"{k} ({t.__name__})" for k, t in _REQUIRED.items() if not isinstance(manifest.get(k), t)]
+    if wrong:
+        raise ExportError(f"{path} lacks or mistypes {', '.join(wrong)}: corrupt manifest; {fix}")
+    unlisted = [f for f in _REQUIRED_FILES if f not in manifest["files"]]
+    bad = [f for f, info in manifest["files"].items()
+           if not isinstance(info, dict) or not isinstance(info.get("sha256"), str)
+           or not isinstance(info.get("bytes"), int) or os.sep in f or f.startswith(".")]
+    if unlisted or bad:
+        raise ExportError(f"{path}: no checksum entry for {unlisted} and malformed ones for {bad}: "
+                          f"corrupt manifest; {fix}")
+    for section, keys in (("model", ("chunk_len", "action_dim", "max_tokens", "use_proprio", "proprio_dim",
+                                     "use_wrist", "name")),
+                          ("policy", ("input_image_size", "action_mode", "dataset", "ensembler")),
+                          ("params", ("file", "names")), ("tokenizer", ("kind",))):
+        missing = [k for k in keys if k not in manifest[section]]
+        if missing:
+            raise ExportError(f"{path}: manifest section {section!r} lacks {missing}: corrupt manifest; {fix}")
+    if manifest["params"]["file"] not in manifest["files"]:
+        raise ExportError(f"{path}: the params file {manifest['params']['file']!r} has no checksum entry: "
+                          f"corrupt manifest; {fix}")
+    return manifest
+
+
 class ExportedPolicy:
     def __init__(self, directory: str, manifest: dict, step_exp, init_exp, params: list, tokenizer):
         self.directory, self.manifest = directory, manifest
@@ -85,11 +128,7 @@ class ExportedPolicy:
         if not os.path.isfile(path):
             raise ExportError(f"{directory!r} holds no {MANIFEST_FILE}: export a checkpoint first with "
                               f"`python -m evla_jax.export --checkpoint=DIR --out={directory}`")
-        with open(path) as f:
-            manifest = json.load(f)
-        if manifest.get("format") != FORMAT_VERSION:
-            raise ExportError(f"{directory}: export format {manifest.get('format')!r}, this loader reads "
-                              f"{FORMAT_VERSION}; re-export the checkpoint with this version of evla_jax")
+        manifest = _read_manifest(directory, path)
         for fname, info in manifest["files"].items():
             fp = os.path.join(directory, fname)
             if not os.path.isfile(fp):

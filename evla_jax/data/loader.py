@@ -119,7 +119,9 @@ class DataIterator:
         if isinstance(statistics, dict):
             missing = [n for n in self.names if n not in statistics]
             if missing:
-                raise KeyError(f"no statistics for {missing}; got {sorted(statistics)}")
+                raise KeyError(f"no statistics for datasets {missing}; the statistics given hold "
+                               f"{sorted(statistics)}: compute them for every dataset of the mixture "
+                               f"(evla_jax.data.load_or_compute_statistics, as train.py does)")
             statistics = [statistics[n] for n in self.names]
         if len(statistics) != len(self.names):
             raise ValueError(f"{len(statistics)} statistics for {len(self.names)} datasets {self.names}")

@@ -151,8 +151,16 @@ def load_statistics(obj: Union[dict, str]) -> Dict[str, DatasetStatistics]:
         where = os.fspath(obj)
         if not os.path.isfile(where):
             raise FileNotFoundError(f"no statistics file {where!r}")
-        with open(where) as f:
-            obj = json.load(f)
+        try:
+            with open(where) as f:
+                obj = json.load(f)
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ValueError(f"{where} is not valid JSON ({e}): a truncated or corrupt statistics file; "
+                             f"delete it and compute the statistics again "
+                             f"(evla_jax.data.load_or_compute_statistics)") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"{where}: statistics must be a JSON object {{dataset name: entry}}, got "
+                         f"{type(obj).__name__}; is this an OpenVLA dataset_statistics.json?")
     out = {}
     for name, d in obj.items():
         if not isinstance(d, dict) or "action" not in d:

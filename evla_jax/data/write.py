@@ -14,18 +14,18 @@ LIBERO's ("modified LIBERO RLDS", what OpenVLA-OFT trains on):
 
 Atomic: everything is written under a hidden temporary folder inside data_dir and moved to
 data_dir/name/version with one rename on close(); an exception inside the `with` block (or a crash)
-leaves nothing at the destination. Read back with tfds.builder_from_directory(data_dir/name/version).
+leaves nothing at the destination, and the next writer of that name removes what a killed one left. Read back with tfds.builder_from_directory(data_dir/name/version).
 """
 
 from __future__ import annotations
 
 import os
 import shutil
-import uuid
 from typing import Optional
 
 import numpy as np
 
+from evla_jax import atomic
 from evla_jax.data._tf import tfds as _tfds
 
 
@@ -169,7 +169,9 @@ class EpisodeWriter:
                 f"overwrite=True to replace it when this writer closes"
             )
         os.makedirs(self.data_dir, exist_ok=True)
-        self._tmp_root = os.path.join(self.data_dir, f".{name}-{self.version}.tmp-{uuid.uuid4().hex[:8]}")
+        # a killed writer's folder is removed here: the rerun starts clean (evla_jax/atomic.py)
+        atomic.remove_stale(os.path.join(self.data_dir, name), tag=f"-{self.version}")
+        self._tmp_root = atomic.tmp_sibling(os.path.join(self.data_dir, name), tag=f"-{self.version}")
         self._tmp_path = os.path.join(self._tmp_root, name, self.version)
         os.makedirs(self._tmp_path)
         tfds = _tfds()

@@ -20,7 +20,7 @@ import numpy as np
 
 from evla_jax.training import param_init
 from evla_jax.training import sharding as shd
-from evla_jax.training.checkpoints import Checkpointer, StopSignal, abstract_with_shardings
+from evla_jax.training.checkpoints import Checkpointer, CheckpointError, StopSignal, abstract_with_shardings
 from evla_jax.training.loss import LossConfig
 from evla_jax.training.optimizer import OptimizerConfig, make_optimizer
 from evla_jax.training.state import TrainState, make_train_step
@@ -93,6 +93,30 @@ def build(config, mesh=None, preprocess: Callable | None = None, init_params: Ca
     return Built(mcfg, graphdef, state, state_shardings, mesh, tx, step_fn)
 
 
+METRICS_FILE = "metrics.jsonl"  # one JSON row per logged step, in workdir
+
+
+def _trim_metrics(path: str, start: int) -> None:
+    """Keep the rows up to the step a run (re)starts from, atomically: rows past it were written by
+    a run killed before its next checkpoint (the resumed run logs those steps again), and a row
+    cut short by the kill does not parse."""
+    if not os.path.exists(path):
+        return
+    keep = []
+    with open(path) as f:
+        for line in f:
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= start:
+                keep.append(line if line.endswith("\n") else line + "\n")
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.writelines(keep)
+    os.replace(tmp, path)
+
+
 class FakeSource:
     """Synthetic batches of the model's exact input shapes (throughput runs, tests without data)."""
 
@@ -122,18 +146,37 @@ class FakeSource:
         return {"kind": "fake", "seed": self.seed, "position": self.position}
 
 
+def check_resumable(ckpt: Checkpointer, config) -> None:
+    """Refuse to resume from a checkpoint of another model (size, overrides) before Orbax is asked
+    to restore it into this run's shapes, with the two models named and the fix."""
+    saved = ckpt.restore_metadata().get("config") or {}
+    saved_model = saved.get("model") or {}
+    want = json.loads(config.to_json_best_effort()).get("model") or {}
+    fields = [k for k in ("size", "overrides") if k in saved_model and saved_model.get(k) != want.get(k)]
+    if fields:
+        theirs = ", ".join(f"{k} {saved_model[k]!r}" for k in fields)
+        ours = ", ".join(f"{k} {want.get(k)!r}" for k in fields)
+        raise CheckpointError(
+            f"{ckpt.directory} holds checkpoints of another model: {theirs}; this run's config has "
+            f"{ours}. Train into a "
+            f"new --config.workdir, or resume with the checkpoint's model "
+            f"(--config.model.size={saved_model.get('size')} and the same overrides)")
+
+
 def run(config, source: Iterator | None = None, statistics: dict | None = None,
         preprocess: Callable | None = None, log: Callable[[str], None] = print,
         progress: bool = True, mesh=None, init_params: Callable | None = None) -> dict:
     """Train for config.train.steps optimizer steps, resuming from the latest checkpoint in workdir."""
     from tqdm.auto import tqdm
 
+    ckpt = Checkpointer(os.path.join(config.workdir, "checkpoints"), max_to_keep=config.train.keep,
+                        async_save=config.train.async_save)
+    if ckpt.latest_step() is not None:
+        check_resumable(ckpt, config)  # before building a model the checkpoint cannot fill
     built = build(config, mesh=mesh, preprocess=preprocess, init_params=init_params)
     mcfg, mesh = built.model_config, built.mesh
     accum = int(config.optim.grad_accum)
     total_micro = int(config.train.steps) * accum
-    ckpt = Checkpointer(os.path.join(config.workdir, "checkpoints"), max_to_keep=config.train.keep,
-                        async_save=config.train.async_save)
     state = built.state
     data_pos = None
     if ckpt.latest_step() is not None:
@@ -149,6 +192,10 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
 
     history = []
     start = int(state.step)
+    os.makedirs(config.workdir, exist_ok=True)
+    metrics_path = os.path.join(config.workdir, METRICS_FILE)
+    _trim_metrics(metrics_path, start)
+    metrics_file = open(metrics_path, "a")
     bar = tqdm(total=total_micro, initial=start, disable=not progress, dynamic_ncols=True,
                desc=config.name)
     t0, n0 = time.perf_counter(), start
@@ -168,6 +215,8 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
                 t0, n0 = time.perf_counter(), micro
                 row = {"step": micro, **{k: float(v) for k, v in m.items()}, "samples_per_s": sps}
                 history.append(row)
+                metrics_file.write(json.dumps(row) + "\n")
+                metrics_file.flush()
                 bar.set_postfix(loss=f"{row['loss']:.3f}", ce=f"{row['ce']:.3f}",
                                 l1=f"{row['l1']:.3f}", acc=f"{row['token_accuracy']:.2f}",
                                 sps=f"{sps:.1f}")
@@ -179,6 +228,7 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
                 log(f"stopped by signal at micro-step {micro}; checkpoint saved")
                 break
     bar.close()
+    metrics_file.close()
     ckpt.close()
     if int(state.step) != micro:  # the step function advances state.step by exactly one
         raise RuntimeError(f"host step counter {micro} != state.step {int(state.step)}")
