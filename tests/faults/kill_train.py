@@ -16,10 +16,10 @@ shuffle buffer, and at a uniformly random time since start.  After each kill the
 where it landed.  One persistent XLA compilation cache (JAX_COMPILATION_CACHE_DIR) serves every
 process, so only the first one compiles.
 
-  python tests/faults/kill_train.py --kills=24 --out=/tmp/evla_kill    # the full run (report)
+  nice -n 15 python tests/faults/kill_train.py --kills=24 --out=/tmp/evla_kill   # the full run
   tests/faults/test_kill_train.py                                      # CI: 2 kills; slow: 20+
 
-Runs on the CPU; every child runs under `nice -n 15`.
+Runs on the CPU; start it under `nice -n 15` (the children inherit it).
 """
 
 from __future__ import annotations
@@ -51,7 +51,7 @@ class Setup:
     save_every: int = 3
     total_steps: int = 12  # the schedule's length: fixed, so every length of run shares one XLA program
     tasks: str = "pick_block_away"  # the collected dataset: one task, 2 episodes (configs/sim.py:debug)
-    nice: int = 15
+    nice: int = 0  # extra niceness of each child on top of the inherited one (run the campaign under nice)
     data: str = ""  # a data_dir holding evla_sim_real_debug (default: out/data, collected by the first run)
     cache: str = ""  # the XLA compilation cache shared by every process (default: out/jax_cache)
 
@@ -262,6 +262,14 @@ def compare_states(a: dict, b: dict) -> list[str]:
     return bad
 
 
+def _dump(setup: Setup, report: dict) -> None:
+    """The report so far, atomically (a long campaign can be stopped and still be read)."""
+    tmp = os.path.join(setup.out, "report.json.tmp")
+    with open(tmp, "w") as f:
+        json.dump(report, f, indent=1, default=str)
+    os.replace(tmp, os.path.join(setup.out, "report.json"))
+
+
 def campaign(setup: Setup, kills: int, kills_per_episode: int = 4, seed: int = 0, log=print) -> dict:
     """The reference run, then episodes of `kills_per_episode` kills each on a fresh workdir, each
     finished by a run to completion and compared with the reference. Returns the report."""
@@ -307,6 +315,7 @@ def campaign(setup: Setup, kills: int, kills_per_episode: int = 4, seed: int = 0
                 report["failures"].append(f"episode {e} run {j}: restored {r.restored}, last complete "
                                           f"checkpoint was {r.complete_before}")
             report["resumed_from"][str(r.restored)] += 1
+            _dump(setup, report)
             for step, row in r.rows.items():  # steps logged by any run equal the reference's
                 if row != ref_rows.get(step):
                     report["failures"].append(f"episode {e} run {j}: step {step} row {row} != reference "
@@ -324,6 +333,8 @@ def campaign(setup: Setup, kills: int, kills_per_episode: int = 4, seed: int = 0
     report["landed"] = dict(report["landed"])
     report["aimed"] = dict(report["aimed"])
     report["resumed_from"] = dict(report["resumed_from"])
+    report["done"] = True
+    _dump(setup, report)
     return report
 
 
@@ -339,10 +350,8 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default="", help="XLA compilation cache folder (default: in --out)")
     a = ap.parse_args(argv)
     setup = Setup(a.out, a.steps, a.save_every, data=a.data, cache=a.cache)
-    rep = campaign(setup, a.kills, a.per_episode, a.seed)
+    rep = campaign(setup, a.kills, a.per_episode, a.seed, log=lambda s: print(s, flush=True))
     print(json.dumps(rep, indent=1, default=str))
-    with open(os.path.join(a.out, "report.json"), "w") as f:
-        json.dump(rep, f, indent=1, default=str)
     return 1 if rep["failures"] else 0
 
 
