@@ -1,5 +1,9 @@
 """Orbax checkpoints with composite items, written atomically by Orbax (tmp dir, then rename).
 
+A `kill -9` at any moment (also inside an asynchronous save) leaves at most an unfinished
+temporary step folder, which Orbax never lists as a step; the training run that owns the folder
+removes those on start (cleanup_partial), so a rerun resumes from the last complete step.
+
 Each step folder holds:
   state/               the whole TrainState (trainable params, frozen params, optimizer, rng, step)
   config/              the run's config (JSON), so a checkpoint says how to rebuild its model
@@ -30,11 +34,17 @@ class CheckpointError(RuntimeError):
 
 class Checkpointer:
     def __init__(self, directory: str, max_to_keep: int = 3, async_save: bool = True,
-                 save_interval_steps: int = 1):
+                 save_interval_steps: int = 1, cleanup_partial: bool = False):
+        """cleanup_partial: remove what a killed run's unfinished saves left (Orbax's temporary
+        step folders, our JSON temporaries). Only for the run that owns the folder (training):
+        a reader (eval, export) must not, or it would delete a live run's save in flight."""
         self.directory = os.path.abspath(directory)
+        if cleanup_partial:
+            _remove_stale_json_tmp(self.directory)
         opts = ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep, enable_async_checkpointing=async_save,
-            save_interval_steps=save_interval_steps, create=True)
+            save_interval_steps=save_interval_steps, create=True,
+            cleanup_tmp_directories=cleanup_partial)
         self.manager = ocp.CheckpointManager(self.directory, options=opts, item_names=ITEMS)
 
     def latest_step(self) -> int | None:
@@ -114,6 +124,22 @@ class Checkpointer:
 def abstract_with_shardings(tree: Any, shardings: Any) -> Any:
     return jax.tree_util.tree_map(
         lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, shardings)
+
+
+def _remove_stale_json_tmp(directory: str) -> None:
+    """`<name>.tmp-<pid>` files of _write_json_atomic whose process is gone (killed mid-write)."""
+    if not os.path.isdir(directory):
+        return
+    for name in os.listdir(directory):
+        head, sep, pid = name.rpartition(".tmp-")
+        if not (sep and head and pid.isdigit()) or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            os.remove(os.path.join(directory, name))
+        except PermissionError:
+            pass
 
 
 def _write_json_atomic(path: str, obj: Any) -> None:

@@ -170,7 +170,7 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
     from tqdm.auto import tqdm
 
     ckpt = Checkpointer(os.path.join(config.workdir, "checkpoints"), max_to_keep=config.train.keep,
-                        async_save=config.train.async_save)
+                        async_save=config.train.async_save, cleanup_partial=True)
     if ckpt.latest_step() is not None:
         check_resumable(ckpt, config)  # before building a model the checkpoint cannot fill
     built = build(config, mesh=mesh, preprocess=preprocess, init_params=init_params)

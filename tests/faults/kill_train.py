@@ -130,8 +130,11 @@ def load_state(workdir: str, step: int) -> dict:
     import jax
     import orbax.checkpoint as ocp
 
-    with ocp.StandardCheckpointer() as c:
+    c = ocp.StandardCheckpointer()
+    try:
         tree = c.restore(os.path.join(workdir, "checkpoints", str(step), "state"))
+    finally:
+        c.close()
     flat = jax.tree_util.tree_flatten_with_path(tree)[0]
     return {jax.tree_util.keystr(p): np.asarray(x) for p, x in flat}
 
@@ -209,6 +212,8 @@ class Runner:
     def _aim_and_kill(self, p, kind, probe_log, workdir, resumed, t0, watch_saves) -> bool:
         d, s = self.durations, self.s
         first = (resumed or 0) + 1
+        if first > s.steps:  # the run is complete already: nothing left to kill it in
+            kind = None
         if kind is None:
             if watch_saves:  # the reference: when does each step folder appear after save-begin?
                 while p.poll() is None:

@@ -69,3 +69,36 @@ def test_landing_places_are_classified_from_the_probe_events():
     assert K.classify(ev[:1], set()) == ["while the data pipeline fills its buffer"]
     assert K.classify([], set()) == ["before the first step (startup, restore, compile)"]
     assert K.classify(ev[:4], set()) == ["between phases"]
+
+
+def test_the_training_run_removes_what_killed_saves_left_and_readers_do_not(tmp_path):
+    """A kill inside a save leaves `<step>.orbax-checkpoint-tmp-<t>` (half written) and perhaps a
+    `dataset_statistics.json.tmp-<pid>`: never listed as a step; the training run's Checkpointer
+    (cleanup_partial=True) removes them, a reader's (eval, export) leaves them alone."""
+    import subprocess
+    import sys
+
+    import numpy as np
+
+    from evla_jax.training.checkpoints import Checkpointer
+
+    d = tmp_path / "checkpoints"
+    ck = Checkpointer(str(d), async_save=False)
+    ck.save(2, {"w": np.arange(3, dtype=np.float32)}, config={"model": {"size": "debug"}}, force=True)
+    ck.close()
+    half = d / "4.orbax-checkpoint-tmp-1797480000123456"
+    (half / "state").mkdir(parents=True)
+    (half / "state" / "manifest.ocdbt").write_bytes(b"\x00" * 7)  # cut short
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    stale = d / f"dataset_statistics.json.tmp-{dead}"
+    stale.write_text('{"partial": ')
+    reader = Checkpointer(str(d), async_save=False)
+    assert reader.latest_step() == 2 and reader.all_steps() == [2]  # the half step is not a step
+    reader.close()
+    assert half.exists() and stale.exists()
+    owner = Checkpointer(str(d), async_save=True, cleanup_partial=True)
+    assert owner.latest_step() == 2
+    owner.close()
+    assert not half.exists() and not stale.exists()
+    assert sorted(p.name for p in d.iterdir()) == ["2"]
