@@ -176,13 +176,15 @@ class Runner:
                    JAX_PLATFORMS="cpu")
         return env
 
-    def run(self, workdir: str, kind: str | None, watch_saves: bool = False, timeout: float = 900) -> Run:
+    def run(self, workdir: str, kind: str | None, watch_saves: bool = False, timeout: float = 3600,
+            name: str = "") -> Run:
         self.n += 1
         r = Run(self.n, kind)
         before, _ = complete_steps(workdir)
         r.complete_before = max(before) if before else None
-        probe_log = os.path.join(self.s.out, f"probe-{self.n:03d}.log")
-        with open(os.path.join(self.s.out, f"run-{self.n:03d}.out"), "w") as out:
+        name = name or f"{self.n:03d}"
+        probe_log = os.path.join(self.s.out, f"probe-{name}.log")
+        with open(os.path.join(self.s.out, f"run-{name}.out"), "w") as out:
             t0 = time.time()
             p = subprocess.Popen(self.s.command(workdir), cwd=ROOT, env=self._env(probe_log), stdout=out,
                                  stderr=subprocess.STDOUT, start_new_session=True)
@@ -257,7 +259,7 @@ class Runner:
             elif name == "fill-end" and open_t is not None:
                 fills.append(t - open_t)
         self.durations = {"step": float(np.median(steps)) if steps else 0.2,
-                          "save": float(np.median(saves)) if saves else 0.5,
+                          "save": float(np.median(saves)) if saves else 3.0,
                           "fill": float(np.median(fills)) if fills else 0.2, "total": ref.seconds}
 
 
@@ -275,36 +277,35 @@ def _dump(setup: Setup, report: dict) -> None:
     os.replace(tmp, os.path.join(setup.out, "report.json"))
 
 
-def campaign(setup: Setup, kills: int, kills_per_episode: int = 4, seed: int = 0, log=print) -> dict:
-    """The reference run, then episodes of `kills_per_episode` kills each on a fresh workdir, each
-    finished by a run to completion and compared with the reference. Returns the report."""
-    os.makedirs(setup.out, exist_ok=True)
-    rng = random.Random(seed)
-    runner = Runner(setup, rng, log)
-    ref_dir = os.path.join(setup.out, "reference")
-    shutil.rmtree(ref_dir, ignore_errors=True)
-    ref = runner.run(ref_dir, None, watch_saves=True)
-    assert ref.rc == 0, f"the uninterrupted run failed (rc {ref.rc}); see {setup.out}/run-001.out"
-    runner.learn_durations(ref, ref_dir)
-    ref_state = load_state(ref_dir, setup.steps)
-    ref_rows = ref.rows
-    assert sorted(ref_rows) == list(range(1, setup.steps + 1)), sorted(ref_rows)
-    log(f"reference: {ref.seconds:.0f} s, durations {runner.durations}")
-
-    report = {"kills": 0, "runs": 1, "landed": Counter(), "aimed": Counter(), "episodes": [],
-              "failures": [], "resumed_from": Counter(), "partial_left": 0,
-              "durations": runner.durations, "reference_seconds": ref.seconds}
-    e = 0
-    while report["kills"] < kills:
-        e += 1
-        wd = os.path.join(setup.out, f"episode-{e:02d}")
-        shutil.rmtree(wd, ignore_errors=True)
-        runs = []
-        n_kill = min(kills_per_episode, kills - report["kills"])
-        for j in range(n_kill + 1):
-            kind = KINDS[(report["kills"]) % len(KINDS)] if j < n_kill else None  # every kind in turn
-            r = runner.run(wd, kind)
-            runs.append(r)
+def _episode(setup: Setup, e: int, n_kill: int, first_kind: int, runner: "Runner", ref_rows: dict,
+             ref_state: dict, report: dict, lock, log) -> None:
+    """One fresh workdir: n_kill runs killed at aimed moments, then one run to the end."""
+    wd = os.path.join(setup.out, f"episode-{e:02d}")
+    shutil.rmtree(wd, ignore_errors=True)
+    runs = []
+    for j in range(n_kill + 1):
+        kind = KINDS[(first_kind + j) % len(KINDS)] if j < n_kill else None  # every kind in turn
+        r = runner.run(wd, kind, name=f"e{e:02d}-r{j}")
+        runs.append(r)
+        fails = []
+        # resumes from the last complete checkpoint (None: starts fresh), never from a partial one
+        if r.restored != r.complete_before and not (r.killed and r.restored is None and not any(
+                name == "restore" or name.startswith("step") for _, name, _ in r.events)):
+            fails.append(f"episode {e} run {j}: restored {r.restored}, last complete checkpoint was "
+                         f"{r.complete_before}")
+        for step, row in r.rows.items():  # steps logged by any run equal the reference's
+            if row != ref_rows.get(step):
+                fails.append(f"episode {e} run {j}: step {step} row {row} != reference {ref_rows.get(step)}")
+        if kind is None:
+            if r.rc != 0:
+                fails.append(f"episode {e}: the final run failed with rc {r.rc}")
+            else:
+                if sorted(r.rows) != list(range(1, setup.steps + 1)):
+                    fails.append(f"episode {e}: metrics.jsonl has steps {sorted(r.rows)}")
+                bad = compare_states(load_state(wd, setup.steps), ref_state)
+                if bad:
+                    fails.append(f"episode {e}: final state differs from the reference in {bad[:5]}")
+        with lock:
             report["runs"] += 1
             if kind is not None:
                 report["aimed"][kind] += 1
@@ -312,29 +313,63 @@ def campaign(setup: Setup, kills: int, kills_per_episode: int = 4, seed: int = 0
                 report["kills"] += 1
                 report["landed"].update(r.landed)
                 report["partial_left"] += bool(r.partial_after)
-            log(f"episode {e} run {j}: aimed {kind}, killed={r.killed} rc={r.rc} restored={r.restored} "
-                f"(complete before: {r.complete_before}) landed={r.landed} partial={r.partial_after}")
-            # resumes from the last complete checkpoint (None: starts fresh), never from a partial one
-            if r.restored != r.complete_before and not (r.killed and r.restored is None and not any(
-                    name == "restore" or name.startswith("step") for _, name, _ in r.events)):
-                report["failures"].append(f"episode {e} run {j}: restored {r.restored}, last complete "
-                                          f"checkpoint was {r.complete_before}")
             report["resumed_from"][str(r.restored)] += 1
+            report["failures"] += fails
+            report["log"].append(f"episode {e} run {j}: aimed {kind}, killed={r.killed} rc={r.rc} "
+                                 f"{r.seconds:.0f} s restored={r.restored} (complete before: "
+                                 f"{r.complete_before}) landed={r.landed} partial={r.partial_after}")
+            log(report["log"][-1])
             _dump(setup, report)
-            for step, row in r.rows.items():  # steps logged by any run equal the reference's
-                if row != ref_rows.get(step):
-                    report["failures"].append(f"episode {e} run {j}: step {step} row {row} != reference "
-                                              f"{ref_rows.get(step)}")
-        final = runs[-1]
-        if final.rc != 0:
-            report["failures"].append(f"episode {e}: the final run failed with rc {final.rc}")
-        else:
-            if sorted(final.rows) != list(range(1, setup.steps + 1)):
-                report["failures"].append(f"episode {e}: metrics.jsonl has steps {sorted(final.rows)}")
-            bad = compare_states(load_state(wd, setup.steps), ref_state)
-            if bad:
-                report["failures"].append(f"episode {e}: final state differs from the reference in {bad[:5]}")
+    with lock:
         report["episodes"].append({"workdir": wd, "runs": len(runs), "kills": sum(r.killed for r in runs)})
+
+
+def campaign(setup: Setup, kills: int, kills_per_episode: int = 4, seed: int = 0, log=print,
+             workers: int = 1, reference: str = "") -> dict:
+    """The reference run (or `reference`, a finished one with its probe log), then episodes of
+    `kills_per_episode` kills each on fresh workdirs (`workers` at a time), each finished by a
+    run to completion and compared with the reference. Returns the report."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    os.makedirs(setup.out, exist_ok=True)
+    runner = Runner(setup, random.Random(seed), log)
+    if reference:
+        ref_dir = reference
+        ref = Run(0, None, events=read_events(os.path.join(reference, "probe.log")), rows=read_rows(reference))
+        ref.seconds = ref.events[-1][0] - ref.events[0][0] if ref.events else 60.0
+        runner.save_seen = {}
+    else:
+        ref_dir = os.path.join(setup.out, "reference")
+        shutil.rmtree(ref_dir, ignore_errors=True)
+        ref = runner.run(ref_dir, None, watch_saves=True, name="reference")
+        assert ref.rc == 0, f"the uninterrupted run failed (rc {ref.rc}); see {setup.out}/run-reference.out"
+        shutil.copyfile(os.path.join(setup.out, "probe-reference.log"), os.path.join(ref_dir, "probe.log"))
+    runner.learn_durations(ref, ref_dir)
+    ref_state = load_state(ref_dir, setup.steps)
+    ref_rows = ref.rows
+    assert sorted(ref_rows) == list(range(1, setup.steps + 1)), sorted(ref_rows)
+    log(f"reference: {ref.seconds:.0f} s, durations {runner.durations}")
+
+    report = {"kills": 0, "runs": 0 if reference else 1, "landed": Counter(), "aimed": Counter(),
+              "episodes": [], "failures": [], "resumed_from": Counter(), "partial_left": 0,
+              "durations": runner.durations, "reference_seconds": ref.seconds, "log": []}
+    plan, left, e = [], kills, 0
+    while left > 0:
+        n = min(kills_per_episode, left)
+        plan.append((e + 1, n, kills - left))
+        left, e = left - n, e + 1
+    lock = threading.Lock()
+
+    def one(item):
+        e, n, first = item
+        r = Runner(setup, random.Random(seed * 1000 + e), log)
+        r.durations = runner.durations
+        _episode(setup, e, n, first, r, ref_rows, ref_state, report, lock, log)
+
+    with ThreadPoolExecutor(max_workers=max(1, workers)) as pool:
+        for f in [pool.submit(one, item) for item in plan]:
+            f.result()
     report["landed"] = dict(report["landed"])
     report["aimed"] = dict(report["aimed"])
     report["resumed_from"] = dict(report["resumed_from"])
@@ -353,9 +388,12 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data", default="", help="data_dir with the debug dataset (default: collect into --out)")
     ap.add_argument("--cache", default="", help="XLA compilation cache folder (default: in --out)")
+    ap.add_argument("--workers", type=int, default=1, help="episodes run at the same time")
+    ap.add_argument("--reference", default="", help="a finished reference workdir (with probe.log) to reuse")
     a = ap.parse_args(argv)
     setup = Setup(a.out, a.steps, a.save_every, data=a.data, cache=a.cache)
-    rep = campaign(setup, a.kills, a.per_episode, a.seed, log=lambda s: print(s, flush=True))
+    rep = campaign(setup, a.kills, a.per_episode, a.seed, log=lambda s: print(s, flush=True),
+                   workers=a.workers, reference=a.reference)
     print(json.dumps(rep, indent=1, default=str))
     return 1 if rep["failures"] else 0
 

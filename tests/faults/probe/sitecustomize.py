@@ -1,7 +1,8 @@
 """Test-only probe for the kill tests (tests/faults/kill_train.py): when EVLA_PROBE_LOG is set,
 train.py's process appends one line per phase change to that file ("<unix time> <event> [step]"),
 with unbuffered O_APPEND writes that a kill -9 cannot leave half in a buffer.  Events:
-fill-begin/end (a dataset block of the shuffle buffer is read), step-begin N (dispatch of micro-
+fill-begin/end (a block of the shuffle buffer is built, or the loader's producer thread makes
+a batch for its prefetch queue: episodes read, frames decoded), step-begin N (dispatch of micro-
 step N), step-end N (its metrics row is written), save-begin/save-end N (the Checkpointer's save
 call, asynchronous: the write goes on in the background after save-end), restore N.
 
@@ -22,7 +23,7 @@ if _PATH:
     def _install():
         import functools
 
-        from evla_jax.data import sampler
+        from evla_jax.data import loader, sampler
         from evla_jax.training import checkpoints, trainer
 
         build_block = sampler.DatasetStream._build
@@ -36,6 +37,18 @@ if _PATH:
                 mark("fill-end")
 
         sampler.DatasetStream._build = _build
+
+        make_batch = loader.DataIterator._make_batch  # the producer thread filling the prefetch queue
+
+        @functools.wraps(make_batch)
+        def _make_batch(self, *a, **k):
+            mark("fill-begin")
+            try:
+                return make_batch(self, *a, **k)
+            finally:
+                mark("fill-end")
+
+        loader.DataIterator._make_batch = _make_batch
 
         save = checkpoints.Checkpointer.save
 
