@@ -224,7 +224,7 @@ class Runner:
                     time.sleep(0.01)
             return False
         if kind == "step":
-            k = self.rng.randint(first, s.steps)
+            k = self.rng.randint(first, max(first, s.steps - 1))  # the last step's kill could miss the exit
             t = self._wait_event(p, probe_log, lambda name, n: name == "step-begin" and n == k, t0)
             delay = self.rng.uniform(0, d.get("step", 0.2))
         elif kind == "save":

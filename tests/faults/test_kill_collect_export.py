@@ -2,9 +2,10 @@
 written dataset or policy folder where a reader takes it for complete, and the rerun finishes the
 job or starts clean (the killed process's temporary folder is removed).
 
-CI: child processes that SIGKILL themselves at the exact moments that matter (after an episode,
-just before the rename that publishes the dataset, between the two renames of an overwrite; just
-before the export's rename).  Slow: the real CLIs, `python -m evla_jax.sim.collect` and
+CI: child processes that SIGKILL themselves at the exact moments that matter for a dataset (after
+an episode, just before the rename that publishes it, between the two renames of an overwrite),
+and the cleanup of dead writers' folders (evla_jax/atomic.py) that exports share.  Slow: an export
+child killed just before its rename, and the real CLIs, `python -m evla_jax.sim.collect` and
 `python -m evla_jax.export`, killed from outside at random moments and run again."""
 
 from __future__ import annotations
@@ -135,6 +136,7 @@ E.export_policy(graphdef, state, cfg, stats, None, out, platforms=("cpu",))
 """
 
 
+@pytest.mark.slow  # two exports of the debug model in child processes: minutes on 2 cores
 def test_a_killed_export_is_never_taken_for_complete(tmp_path):
     from evla_jax.export_runtime import ExportedPolicy, ExportError
 
@@ -147,6 +149,29 @@ def test_a_killed_export_is_never_taken_for_complete(tmp_path):
     assert leftovers(tmp_path) == []
     p = ExportedPolicy.load(out)  # verifies every checksum
     assert p.chunk_len == 8
+
+
+def test_only_folders_of_dead_writers_are_removed(tmp_path):
+    """evla_jax.atomic, which export_policy and EpisodeWriter call before writing: a dead
+    process's temporary sibling (and its `.old`) goes, a live one's and other names stay."""
+    from evla_jax import atomic
+
+    final = str(tmp_path / "policy")
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        mine = atomic.tmp_sibling(final)
+        theirs = mine.replace(f"-{os.getpid()}-", f"-{dead}-")
+        running = mine.replace(f"-{os.getpid()}-", f"-{live.pid}-")
+        for d in (mine, theirs, theirs + ".old", running, str(tmp_path / ".other.tmp-x")):
+            os.makedirs(d)
+        assert sorted(atomic.remove_stale(final)) == sorted([os.path.basename(theirs),
+                                                             os.path.basename(theirs) + ".old"])
+        assert sorted(os.listdir(tmp_path)) == sorted(os.path.basename(d) for d in (mine, running, ".other.tmp-x"))
+    finally:
+        live.kill()  # the sleeper this test started
+        live.wait()
 
 
 # -- the real command lines, killed from outside ---------------------------------------------
