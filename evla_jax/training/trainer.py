@@ -170,7 +170,8 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
     from tqdm.auto import tqdm
 
     ckpt = Checkpointer(os.path.join(config.workdir, "checkpoints"), max_to_keep=config.train.keep,
-                        async_save=config.train.async_save, cleanup_partial=True)
+                        async_save=config.train.async_save,
+                        cleanup_partial=jax.process_index() == 0)  # one host cleans the shared folder
     if ckpt.latest_step() is not None:
         check_resumable(ckpt, config)  # before building a model the checkpoint cannot fill
     built = build(config, mesh=mesh, preprocess=preprocess, init_params=init_params)
@@ -194,8 +195,11 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
     start = int(state.step)
     os.makedirs(config.workdir, exist_ok=True)
     metrics_path = os.path.join(config.workdir, METRICS_FILE)
-    _trim_metrics(metrics_path, start)
-    metrics_file = open(metrics_path, "a")
+    if jax.process_index() == 0:  # one writer of the shared workdir's metrics
+        _trim_metrics(metrics_path, start)
+        metrics_file = open(metrics_path, "a")
+    else:
+        metrics_file = open(os.devnull, "w")
     bar = tqdm(total=total_micro, initial=start, disable=not progress, dynamic_ncols=True,
                desc=config.name)
     t0, n0 = time.perf_counter(), start
