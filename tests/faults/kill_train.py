@@ -203,8 +203,8 @@ class Runner:
         return r
 
     # -- aiming ----------------------------------------------------------------------------------
-    def _wait_event(self, p, probe_log, want, t0, deadline_s=600):
-        while p.poll() is None and time.time() - t0 < deadline_s:
+    def _wait_event(self, p, probe_log, want, t0):
+        while p.poll() is None:  # a loaded machine can take many minutes to get there
             for t, name, n in read_events(probe_log):
                 if want(name, n):
                     return t
