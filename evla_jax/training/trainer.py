@@ -20,7 +20,7 @@ import numpy as np
 
 from evla_jax.training import console, param_init
 from evla_jax.training import sharding as shd
-from evla_jax.training.checkpoints import Checkpointer, abstract_with_shardings, model_config_from
+from evla_jax.training.checkpoints import Checkpointer, CheckpointError, abstract_with_shardings, model_config_from
 from evla_jax.training.loss import LossConfig
 from evla_jax.training.optimizer import OptimizerConfig, make_optimizer
 from evla_jax.training.state import TrainState, make_train_step
@@ -86,6 +86,44 @@ def build(config, mesh=None, preprocess: Callable | None = None, init_params: Ca
     return Built(mcfg, graphdef, state, state_shardings, mesh, tx, step_fn)
 
 
+def _trim_metrics(path: str, start: int) -> None:
+    """Keep the rows up to the step a run (re)starts from, atomically: rows past it were written by
+    a run killed before its next checkpoint (the resumed run logs those steps again), and a row
+    cut short by the kill does not parse."""
+    if not os.path.exists(path):
+        return
+    keep = []
+    with open(path) as f:
+        for line in f:
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(row, dict) and isinstance(row.get("step"), int) and row["step"] <= start:
+                keep.append(line if line.endswith("\n") else line + "\n")
+    tmp = f"{path}.tmp-{os.getpid()}"
+    with open(tmp, "w") as f:
+        f.writelines(keep)
+    os.replace(tmp, path)
+
+
+def check_resumable(ckpt: Checkpointer, config) -> None:
+    """Refuse to resume from a checkpoint of another model (size, overrides) before Orbax is asked
+    to restore it into this run's shapes, with the two models named and the fix."""
+    saved = ckpt.restore_metadata().get("config") or {}
+    saved_model = saved.get("model") or {}
+    want = json.loads(config.to_json_best_effort()).get("model") or {}
+    fields = [k for k in ("size", "overrides") if k in saved_model and saved_model.get(k) != want.get(k)]
+    if fields:
+        theirs = ", ".join(f"{k} {saved_model[k]!r}" for k in fields)
+        ours = ", ".join(f"{k} {want.get(k)!r}" for k in fields)
+        raise CheckpointError(
+            f"{ckpt.directory} holds checkpoints of another model: {theirs}; this run's config has "
+            f"{ours}. Train into a "
+            f"new --config.workdir, or resume with the checkpoint's model "
+            f"(--config.model.size={saved_model.get('size')} and the same overrides)")
+
+
 class FakeSource:
     """Synthetic batches of the model's exact input shapes (throughput runs, tests without data)."""
 
@@ -119,13 +157,18 @@ class MetricsLog:
     """Rows of metrics, appended to <workdir>/metrics.jsonl (kept across resumes) and, where
     TensorFlow imports, to TensorBoard event files in <workdir>/tensorboard."""
 
-    def __init__(self, workdir: str):
+    def __init__(self, workdir: str, start: int = 0):
         os.makedirs(workdir, exist_ok=True)
         self.path = os.path.join(workdir, "metrics.jsonl")
         self._tb = None
         self._tb_dir = os.path.join(workdir, "tensorboard")
+        self.enabled = jax.process_index() == 0  # one writer of a shared workdir
+        if self.enabled:
+            _trim_metrics(self.path, start)
 
     def write(self, row: dict) -> None:
+        if not self.enabled:
+            return
         with open(self.path, "a") as f:
             f.write(json.dumps(row) + "\n")
         if self._tb is None:
@@ -172,12 +215,15 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
     go to history, the progress bar and <workdir>/metrics.jsonl with kind=name."""
     from tqdm.auto import tqdm
 
+    ckpt = Checkpointer(os.path.join(config.workdir, "checkpoints"), max_to_keep=config.train.keep,
+                        async_save=config.train.async_save,
+                        cleanup_partial=jax.process_index() == 0)  # one host cleans the shared folder
+    if ckpt.latest_step() is not None:
+        check_resumable(ckpt, config)  # before building a model the checkpoint cannot fill
     built = build(config, mesh=mesh, preprocess=preprocess, init_params=init_params)
     mcfg, mesh = built.model_config, built.mesh
     accum = int(config.optim.grad_accum)
     total_micro = int(config.train.steps) * accum
-    ckpt = Checkpointer(os.path.join(config.workdir, "checkpoints"), max_to_keep=config.train.keep,
-                        async_save=config.train.async_save)
     state = built.state
     data_pos = None
     if ckpt.latest_step() is not None:
@@ -194,9 +240,9 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
     history = []
     budget_s = float(config.train.get("time_budget_s", 0) or 0)  # 0: no limit
     t_run = time.monotonic()
-    mlog = MetricsLog(config.workdir)
-    hook_post: dict = {}
     start = int(state.step)
+    mlog = MetricsLog(config.workdir, start)
+    hook_post: dict = {}
     micro = start  # counted on the host: reading state.step would wait for every step to finish,
     # so the next batch could not be prepared while the device runs the current one
     if start >= total_micro:
