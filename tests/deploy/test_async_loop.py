@@ -131,7 +131,8 @@ def test_run_arm_async_on_the_simulated_arm_with_a_200ms_policy(capsys, monkeypa
 
     monkeypatch.delenv("EVLA_POLICY", raising=False)
     out_json = tmp_path / "report.json"
-    assert run_arm.main(["--async", "--policy-delay-ms=200", "--sim-image-size=32", f"--report={out_json}"]) == 0
+    args = ["--async", "--policy-delay-ms=200", "--sim-image-size=32", "--max-chunk-age=3", f"--report={out_json}"]
+    assert run_arm.main(args) == 0
     out = capsys.readouterr().out
     assert "slowed to 200 ms" in out and "success: True" in out and "without a new target" in out
     rep = json.loads(out_json.read_text())
