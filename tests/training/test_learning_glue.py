@@ -276,13 +276,13 @@ def _assert_disjoint(streams: dict):
 
 
 def _zero_evaluate(policy_cls=None):
-    from evla_jax.evaluation import rollout
+    from evla_jax.evaluation import evaluate
     from evla_jax.evaluation.policy import ZeroPolicy
 
     def evaluate_checkpoint(checkpoint_dir, suite="in_distribution", ensembler="adahorizon", episodes_per_task=10,
                             num_envs=32, seed=7, out_dir=None, step=None, **kw):
         kw.pop("videos", None), kw.pop("progress", None)
-        return rollout.evaluate(ZeroPolicy(), suite, ensembler, episodes_per_task, num_envs, seed, None,
+        return evaluate(ZeroPolicy(), suite, ensembler, episodes_per_task, num_envs, seed, None,
                                 videos=0, progress=False, **kw)
 
     return evaluate_checkpoint
