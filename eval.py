@@ -2,7 +2,7 @@
 
   python eval.py --config=configs/sim.py --checkpoint=runs/sim_cpu \
       --ensemblers=cont,ar,adahorizon,act_temporal,cogact,hybridvla \
-      --thresholds=0.01,0.02,0.03,0.05,0.08 --episodes_per_task=100 --seeds=7 --num_envs=256
+      --thresholds=0.01,0.02,0.03,0.05,0.08 --episodes_per_task=100 --seeds=200007 --num_envs=256
   python eval.py --checkpoint=runs/sim_cpu --suites=generalization        # paper Table III's five suites
   python eval.py --policy=expert --episodes_per_task=10               # the scripted expert (sanity)
   python eval.py --benchmark=libero --checkpoint=runs/libero_spatial --libero_suites=libero_spatial
@@ -40,7 +40,8 @@ _ENS = flags.DEFINE_string("ensemblers", None, f"Comma-separated ensemblers (def
 _THR = flags.DEFINE_string("thresholds", "", "AdaHorizon threshold grid, e.g. 0.01,0.03,0.05.")
 _SUITES = flags.DEFINE_string("suites", None, "Suites (Table III names) or 'generalization'.")
 _TASKS = flags.DEFINE_string("tasks", "", "Only these task names (comma-separated).")
-_SEEDS = flags.DEFINE_string("seeds", "7", "Comma-separated seeds.")
+_SEEDS = flags.DEFINE_string("seeds", "", "Comma-separated seeds (default: the config's evaluation seed, "
+                             "config.seed + 200000, disjoint from the training and validation episodes).")
 _EPISODES = flags.DEFINE_integer("episodes_per_task", None, "Episodes per task, cell and seed.")
 _NUM_ENVS = flags.DEFINE_integer("num_envs", None, "Environments per batch.")
 _BACKEND = flags.DEFINE_enum("backend", "auto", ["auto", "cpu", "mjx"], "Rollout path.")
@@ -70,6 +71,15 @@ def parse_ensemblers(text: str):
     return out
 
 
+def _trained_tasks(cfg):
+    """The tasks the config trains on when it cuts the suite (configs/sim.py:cpu), else None."""
+    c = cfg.get("collect") if cfg is not None else None
+    only = c.get("tasks") if c else None
+    if not only:
+        return None
+    return only.split(",") if isinstance(only, str) else list(only)
+
+
 def _floats(text):
     return [float(x) for x in text.split(",") if x.strip()]
 
@@ -82,6 +92,10 @@ def main(argv):
     ckpt = _CKPT.value or (cfg.workdir if cfg is not None else None)
     out = _OUT.value or os.path.join(workdir, "eval")
     seeds = [int(s) for s in _SEEDS.value.split(",") if s.strip()]
+    if not seeds:
+        from evla_jax.training.run_status import _eval_seed
+
+        seeds = [_eval_seed(cfg)] if cfg is not None else [7 + 200_000]
     if ckpt and (_POLICY.value == "vla" or _BENCH.value == "libero") and not os.path.isdir(ckpt):
         what = f"--checkpoint={ckpt}" if _CKPT.value else f"the config's workdir {ckpt} (no --checkpoint)"
         raise ValueError(f"{what}: no such folder; train first (python train.py --config=...) or pass "
@@ -114,7 +128,8 @@ def main(argv):
         policy, suites, cells, episodes_per_task=_EPISODES.value or ev.get("episodes_per_task", 10),
         num_envs=_NUM_ENVS.value or ev.get("num_envs", 32), seeds=seeds, backend=_BACKEND.value,
         max_steps=_MAX_STEPS.value or None, videos=_VIDEOS.value, render_size=_RENDER.value or None,
-        tasks=[t for t in _TASKS.value.split(",") if t] or None)
+        tasks=[t for t in _TASKS.value.split(",") if t] or (
+            _trained_tasks(cfg) if all(rollout.resolve_suite(x) == "real" for x in suites) else None))
     result.meta.update(checkpoint=os.path.abspath(ckpt) if ckpt and _POLICY.value == "vla" else None,
                        command=" ".join(sys.argv))
     run_dir = report.write_report(out, result, _NAME.value)
