@@ -10,7 +10,9 @@ It writes one train.py-style checkpoint (random weights, random AdamW moments of
 weights, the run's config and statistics) under --dir, then restores it in a FRESH subprocess per
 method and repeat, reporting ru_maxrss (peak resident set of that process, MiB) after the imports
 and the abstract model (`base`) and after the restore (`peak`), the bytes TensorStore read from
-disk, and the seconds. Prints a table and appends a record (machine, command, date, numbers) to
+disk, and the seconds. Linux carries ru_maxrss across exec (the parent's high-water mark at the
+fork), so this process never imports jax: the checkpoint is written by a child too, and VmHWM
+(/proc/self/status, per address space) is reported beside ru_maxrss as a cross-check. Prints a table and appends a record (machine, command, date, numbers) to
 benchmarks/results/restore_memory_<platform>.json, written atomically. Measures only.
 """
 
@@ -39,6 +41,12 @@ from evla_jax.training import checkpoints as C
 def rss_mib():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
 
+def hwm_mib():  # the same high-water mark from the kernel's per-address-space counter
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
 def bytes_read():
     m = ts.experimental_collect_matching_metrics("/tensorstore/kvstore/file/bytes_read")
     return int(sum(v["value"] for v in m[0]["values"])) if m else 0
@@ -46,7 +54,7 @@ def bytes_read():
 meta = C.Checkpointer(C.checkpoint_dir(run), async_save=False).restore_metadata()
 mcfg = C.model_config_from(meta["config"])
 jax.block_until_ready(nnx.eval_shape(lambda: mcfg.create(jax.random.PRNGKey(0))))
-base, b0, t0 = rss_mib(), bytes_read(), time.perf_counter()
+base, base_hwm, b0, t0 = rss_mib(), hwm_mib(), bytes_read(), time.perf_counter()
 if method == "restore_policy":
     _, _, params, _ = C.restore_policy(run)
     leaves = jax.tree_util.tree_leaves(params)
@@ -72,6 +80,7 @@ else:
     raise SystemExit(f"unknown method {method}")
 jax.block_until_ready(leaves)
 print("RESULT" + json.dumps({"method": method, "base_mib": base, "peak_mib": rss_mib(),
+                             "base_hwm_mib": base_hwm, "peak_hwm_mib": hwm_mib(),
                              "read_mib": (bytes_read() - b0) / 2**20, "seconds": time.perf_counter() - t0,
                              "weights_mib": sum(x.nbytes for x in leaves) / 2**20}))
 """
@@ -83,7 +92,9 @@ def parse_args(argv=None):
     p.add_argument("--config-variant", default="gpu", help="configs/sim.py variant (gpu: the small model)")
     p.add_argument("--size", default=None, help="override the config's model.size (e.g. debug)")
     p.add_argument("--repeats", type=int, default=2, help="fresh processes per method")
-    p.add_argument("--dir", default=None, help="where the checkpoint goes (default: a temp folder, removed)")
+    p.add_argument("--dir", default=None, help="where the checkpoint goes (default: a temp folder, removed); "
+                   "a checkpoint this script wrote there before is reused")
+    p.add_argument("--write-only", default=None, help=argparse.SUPPRESS)  # child: write RUN, print its info
     p.add_argument("--out", default=None, help="results JSON (default benchmarks/results/restore_memory_<platform>.json)")
     return p.parse_args(argv)
 
@@ -156,10 +167,20 @@ def main(argv=None) -> int:
     if a.platform == "cpu":
         os.environ["JAX_PLATFORMS"] = "cpu"
     sys.path.insert(0, ROOT)
+    if a.write_only:
+        info = write_checkpoint(a.write_only, a.config_variant, a.size)
+        with open(os.path.join(a.write_only, "benchmark_info.json"), "w") as f:
+            json.dump(info, f)
+        return 0
     tmp = a.dir or tempfile.mkdtemp(prefix="restore_memory_")
     run = os.path.join(tmp, "run")
     try:
-        info = write_checkpoint(run, a.config_variant, a.size)
+        info_file = os.path.join(run, "benchmark_info.json")
+        if not os.path.isfile(info_file):
+            cmd = [sys.executable, os.path.abspath(__file__), "--write-only", run, "--platform", a.platform,
+                   "--config-variant", a.config_variant] + (["--size", a.size] if a.size else [])
+            subprocess.run(cmd, check=True, cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT), timeout=3600)
+        info = json.load(open(info_file))
         rows = [measure(m, run, a.platform) for _ in range(a.repeats)
                 for m in ("full_train_state", "restore_policy")]
     finally:
@@ -167,10 +188,10 @@ def main(argv=None) -> int:
             shutil.rmtree(tmp, ignore_errors=True)
     print(f"model {info['model']} (lora_rank {info['lora_rank']}): weights {info['weights_mib']:.1f} MiB, "
           f"AdamW state {info['opt_state_mib']:.1f} MiB")
-    print(f"{'method':<18} {'base MiB':>9} {'peak MiB':>9} {'peak-base':>9} {'read MiB':>9} {'s':>6}")
+    print(f"{'method':<18} {'base MiB':>9} {'peak MiB':>9} {'peak-base':>9} {'VmHWM':>9} {'read MiB':>9} {'s':>6}")
     for r in rows:
         print(f"{r['method']:<18} {r['base_mib']:9.1f} {r['peak_mib']:9.1f} {r['peak_mib'] - r['base_mib']:9.1f} "
-              f"{r['read_mib']:9.1f} {r['seconds']:6.1f}")
+              f"{r['peak_hwm_mib']:9.1f} {r['read_mib']:9.1f} {r['seconds']:6.1f}")
     record = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               "machine": f"{py_platform.node()} {py_platform.processor() or py_platform.machine()}",
               "platform": a.platform, "command": " ".join(["python"] + sys.argv), **info, "rows": rows}
