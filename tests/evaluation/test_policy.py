@@ -79,7 +79,7 @@ def test_load_policy_restores_what_training_saved(built, tmp_path):
             force=True)
     ck.close()
 
-    pol = P.load_policy(c.workdir)
+    pol = P.load_policy(c.workdir, serving_layout="as_trained")
     assert pol.action_mode == "delta" and pol.crop_scale == pytest.approx(0.9)
     assert pol.model_config == built.model_config
     pol.bind(INSTR)
@@ -91,6 +91,12 @@ def test_load_policy_restores_what_training_saved(built, tmp_path):
     want = ref(images, proprio, np.array([0, 1]))
     np.testing.assert_array_equal(np.asarray(got.disc), np.asarray(want.disc))
     np.testing.assert_allclose(got.cont, want.cont, rtol=1e-6)
+    # the default: the serving layout (LoRA merged, layers unrolled, projections fused), the same function
+    fused = P.load_policy(c.workdir)
+    assert fused.model_config.fused_projections and fused.model_config.lora_rank == 0
+    fused.bind(INSTR)
+    got = fused(images, proprio, np.array([0, 1]))
+    np.testing.assert_allclose(got.cont, want.cont, rtol=1e-4, atol=1e-6)
 
     with pytest.raises(FileNotFoundError, match="not a folder"):
         P.load_policy(str(tmp_path / "nothing"))
