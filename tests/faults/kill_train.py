@@ -96,7 +96,7 @@ def complete_steps(workdir: str) -> tuple[list[int], list[str]]:
     if not os.path.isdir(d):
         return [], []
     names = os.listdir(d)
-    return sorted(int(n) for n in names if n.isdigit()), sorted(n for n in names if ".tmp" in n)
+    return sorted(int(n) for n in names if n.isdigit()), sorted(n for n in names if "tmp" in n)  # Orbax: <step>.orbax-checkpoint-tmp[-<t>]
 
 
 def read_rows(workdir: str) -> dict:
