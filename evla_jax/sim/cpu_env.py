@@ -17,7 +17,6 @@ import jax.numpy as jnp
 import mujoco
 import mujoco.rollout
 import numpy as np
-from mujoco import mjx
 
 from evla_jax.sim import expert as sim_expert
 from evla_jax.sim import kinematics, layout as sim_layout, model as sim_model, render as sim_render
@@ -28,12 +27,14 @@ CONTROL_SPEC = int(mujoco.mjtState.mjSTATE_CTRL) | int(mujoco.mjtState.mjSTATE_M
 
 
 @functools.lru_cache(maxsize=None)
-def _task_fns(task: sim_tasks.Task):
-    reset = jax.jit(jax.vmap(lambda k: sim_layout.sample_layout(k, task)))
-    post = jax.jit(jax.vmap(lambda lay, q: (kinematics.proprio(q), kinematics.joint_state(q),
-                                            sim_tasks.success(task, lay.start_xy, q))))
-    ex_init = jax.jit(jax.vmap(lambda k, lay: sim_expert.init(k, task, lay)))
-    ex_act = jax.jit(jax.vmap(lambda es, q, qc, lay: sim_expert.act(task, es, q, qc, lay)))
+def _task_fns():
+    """Layout, observation + success, and expert programs: ONE set for every task (the task's
+    TaskSpec [N] is an argument), so a suite compiles them once per batch size."""
+    reset = jax.jit(jax.vmap(sim_layout.sample_layout))
+    post = jax.jit(jax.vmap(lambda sp, lay, q: (kinematics.proprio(q), kinematics.joint_state(q),
+                                                sim_tasks.success(sp, lay.start_xy, q))))
+    ex_init = jax.jit(jax.vmap(lambda k, sp, lay: sim_expert.init(k, sp, lay)))
+    ex_act = jax.jit(jax.vmap(lambda sp, es, q, qc, lay: sim_expert.act(sp, es, q, qc, lay)))
     return reset, post, ex_init, ex_act
 
 
@@ -44,14 +45,12 @@ def _controller(absolute: bool):
 
 @functools.lru_cache(maxsize=None)
 def _renderer(height: int, width: int, wrist: bool):
-    mx = mjx.put_model(sim_model.load_model())
-
     def _render(gx, gm, look, qpos):
-        img = sim_render.render(mx, gx, gm, look, height, width)
+        img = sim_render.render(None, gx, gm, look, height, width)
         if not wrist:
             return img, None
         p, R = kinematics.fk(qpos[jnp.asarray(sim_model.scene_info().arm_qadr)])
-        return img, sim_render.render_wrist(mx, gx, gm, look, p, R, height, width)
+        return img, sim_render.render_wrist(None, gx, gm, look, p, R, height, width)
 
     return jax.jit(jax.vmap(_render))
 
@@ -69,7 +68,8 @@ class CpuEnv:
         self.task, self.n, self.size, self.wrist, self.render = task, num_envs, image_size, wrist, render
         self.model = sim_model.load_model()
         self.info = sim_model.scene_info()
-        self._reset, self._post, self._ex_init, self._ex_act = _task_fns(task)
+        self.spec = sim_tasks.batch_spec(task, num_envs)
+        self._reset, self._post, self._ex_init, self._ex_act = _task_fns()
         self._ctrl = _controller(absolute)
         self._render = _renderer(image_size, image_size, wrist) if render else None
         nthread = nthread or min(2, num_envs)
@@ -102,7 +102,7 @@ class CpuEnv:
 
     def _observe(self) -> Dict[str, np.ndarray]:
         qpos = self.qpos.astype(np.float32)
-        prop, js, succ = (np.asarray(x) for x in self._post(self.layout, qpos))
+        prop, js, succ = (np.asarray(x) for x in self._post(self.spec, self.layout, qpos))
         obs = {"proprio": prop, "joint_state": js}
         if self.render:
             gx = np.zeros((self.n, self.model.ngeom, 3), np.float32)
@@ -125,7 +125,7 @@ class CpuEnv:
         """Start one episode per key ([N] keys); deterministic per key."""
         if keys.shape[0] != self.n:
             raise ValueError(f"got {keys.shape[0]} keys for {self.n} envs: pass jax.random.split(key, {self.n})")
-        self.layout = self._reset(keys)
+        self.layout = self._reset(keys, self.spec)
         lay = self.layout
         self._mover_params = tuple(np.asarray(x, np.float64) for x in
                                    (lay.mover_center, lay.mover_amp, lay.mover_freq, lay.mover_phase))
@@ -148,8 +148,7 @@ class CpuEnv:
         self.q_cmd = np.asarray(q_new)
         S, dt = self.info.substeps, self.model.opt.timestep
         times = self.time + dt * np.arange(S)
-        mocap = np.stack([self._mover(t) for t in times], 1) if self.task.distractors == "dynamic" \
-            else np.broadcast_to(self._mover(0.0)[:, None], (self.n, S, 3))
+        mocap = np.stack([self._mover(t) for t in times], 1)  # a parked mover has amplitude 0
         control = np.concatenate([np.broadcast_to(np.asarray(ctrl, np.float64)[:, None], (self.n, S, self.model.nu)),
                                   mocap], -1)
         # a cold solver start every control step keeps episodes independent of thread scheduling
@@ -165,11 +164,11 @@ class CpuEnv:
 
     # ------------------------------------------------------------------ the scripted expert
     def expert_init(self, keys):
-        self.expert_state = self._ex_init(keys, self.layout)
+        self.expert_state = self._ex_init(keys, self.spec, self.layout)
 
     def expert_action(self) -> np.ndarray:
-        action, self.expert_state = self._ex_act(self.expert_state, self.qpos.astype(np.float32), self.q_cmd,
-                                                self.layout)
+        action, self.expert_state = self._ex_act(self.spec, self.expert_state, self.qpos.astype(np.float32),
+                                                 self.q_cmd, self.layout)
         return np.asarray(action)
 
     def close(self):

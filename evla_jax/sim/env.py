@@ -1,6 +1,6 @@
 """Batched, jittable MJX environments of the arm's twin (the accelerator path).
 
-API (everything the evaluator needs; `task` and `cfg` are static, hashable):
+API (everything the evaluator needs; `cfg` is static, hashable; `task` is data):
 
   from evla_jax.sim import env, tasks
   tasks.SUITES; tasks.suite("real") -> (Task, ...)      # .name .instruction .max_steps .suite
@@ -9,15 +9,19 @@ API (everything the evaluator needs; `task` and `cfg` are static, hashable):
   state, obs, done, success = env.step(state, action, task, cfg)   # action [N, 7]
     obs["image"] uint8 [N,H,W,3], obs["wrist_image"] (cfg.wrist), obs["proprio"] float32 [N,8]
     (eef xyz, eef ZYX euler, two fingers), obs["joint_state"] [N,7]; done / success bool [N], latched.
-  Both are vmapped over N and jittable end to end (wrap in jax.jit with task/cfg static, or
-  use `env.make(task, cfg)`, which returns jitted reset/step); `lax.scan` over steps works.
+  Both are vmapped over N and jittable end to end; `lax.scan` over steps works. `task` is a Task
+  (one for the batch), or a tasks.TaskSpec [N] (tasks.stack_specs: a batch may mix tasks); it is
+  turned into arrays and kept in the state (`state.task`), so step / expert_act use the task the
+  episode was reset with. Pass the TaskSpec as a jit ARGUMENT and one executable serves every task
+  of every suite (`env.make(task, cfg)` does: its programs are cached per cfg, not per task); a
+  Task closed over inside jit is a constant, and each task then compiles its own program.
   Action (7): [dx, dy, dz, droll, dpitch, dyaw, gripper] per control step (10 Hz), metres and
   radians, gripper 1 = open .. 0 = closed; cfg.absolute: [x, y, z, roll, pitch, yaw, gripper].
   The scripted expert: es = env.expert_init(keys, state, task); action, es = env.expert_act(es, state, task).
   The CPU twin with the same task logic and observations: evla_jax.sim.cpu_env.CpuEnv.
 
 Physics: 25 substeps of 4 ms per control step (MJX); actions become joint targets through the
-jittable damped-least-squares IK of kinematics.py. Rendering: render.py (mjx.ray per pixel).
+jittable damped-least-squares IK of kinematics.py. Rendering: render.py (analytic ray casting).
 On XLA CPU a vmapped mjx.step can hang with jax 0.10 at batch >= 128: see sim/xla_cpu.py.
 This file knows nothing of models or datasets.
 """
@@ -52,7 +56,7 @@ class EnvConfig:
 @dataclasses.dataclass(frozen=True)
 class EnvState:
     """One env (batched along a leading axis by vmap): MJX data, last joint command [6],
-    control step t, the episode's layout, latched done / success."""
+    control step t, the episode's layout, latched done / success, the task as arrays."""
 
     data: mjx.Data
     q_cmd: jax.Array
@@ -60,6 +64,7 @@ class EnvState:
     layout: sim_layout.Layout
     done: jax.Array
     success: jax.Array
+    task: sim_tasks.TaskSpec
 
 
 @functools.lru_cache(maxsize=None)
@@ -95,18 +100,21 @@ def _observe(data: mjx.Data, layout: sim_layout.Layout, cfg: EnvConfig):
     return obs
 
 
-def reset_one(key, task: sim_tasks.Task, cfg: EnvConfig):
+def reset_one(key, task, cfg: EnvConfig):
+    """One env from its key and its (unbatched) TaskSpec or Task."""
     mx = mjx_model()
+    task = sim_tasks.spec(task)
     layout = sim_layout.sample_layout(key, task)
     data = mjx.make_data(mx)
     data = data.replace(qpos=layout.qpos0, mocap_pos=data.mocap_pos.at[0].set(sim_layout.mover_pos(layout, 0.0)))
     info = sim_model.scene_info()
     return EnvState(data=data, q_cmd=layout.qpos0[jnp.asarray(info.arm_qadr)], t=jnp.int32(0), layout=layout,
-                    done=jnp.bool_(False), success=jnp.bool_(False))
+                    done=jnp.bool_(False), success=jnp.bool_(False), task=task)
 
 
-def step_one(state: EnvState, action, task: sim_tasks.Task, cfg: EnvConfig):
+def step_one(state: EnvState, action, cfg: EnvConfig):
     mx = mjx_model()
+    task = state.task
     q_new, ctrl = kinematics.controller(state.q_cmd, action, absolute=cfg.absolute)
     layout = state.layout
 
@@ -118,36 +126,42 @@ def step_one(state: EnvState, action, task: sim_tasks.Task, cfg: EnvConfig):
     success = state.success | sim_tasks.success(task, layout.start_xy, data.qpos)
     t = state.t + 1
     done = state.done | success | (t >= task.max_steps)
-    return EnvState(data=data, q_cmd=q_new, t=t, layout=layout, done=done, success=success)
+    return dataclasses.replace(state, data=data, q_cmd=q_new, t=t, done=done, success=success)
 
 
-def reset(keys, task: sim_tasks.Task, cfg: EnvConfig = EnvConfig()):
-    """keys [N] -> (EnvState [N], obs [N]); deterministic per key."""
-    state = jax.vmap(lambda k: reset_one(k, task, cfg))(keys)
+def reset(keys, task, cfg: EnvConfig = EnvConfig()):
+    """keys [N], task (a Task or a TaskSpec [N]) -> (EnvState [N], obs [N]); deterministic per key."""
+    spec = sim_tasks.batch_spec(task, keys.shape[0])
+    state = jax.vmap(lambda k, sp: reset_one(k, sp, cfg))(keys, spec)
     return state, _observe(state.data, state.layout, cfg)
 
 
-def step(state: EnvState, action, task: sim_tasks.Task, cfg: EnvConfig = EnvConfig()):
-    """(EnvState [N], action [N,7]) -> (EnvState, obs, done [N], success [N])."""
-    state = jax.vmap(lambda s, a: step_one(s, a, task, cfg))(state, action)
+def step(state: EnvState, action, task=None, cfg: EnvConfig = EnvConfig()):
+    """(EnvState [N], action [N,7]) -> (EnvState, obs, done [N], success [N]). The task is the one
+    the state was reset with (`state.task`); the `task` argument is accepted for the callers and unused."""
+    del task
+    state = jax.vmap(lambda s, a: step_one(s, a, cfg))(state, action)
     return state, _observe(state.data, state.layout, cfg), state.done, state.success
 
 
-def expert_init(keys, state: EnvState, task: sim_tasks.Task):
-    return jax.vmap(lambda k, lay: sim_expert.init(k, task, lay))(keys, state.layout)
+def expert_init(keys, state: EnvState, task=None):
+    del task  # the state's own task
+    return jax.vmap(lambda k, sp, lay: sim_expert.init(k, sp, lay))(keys, state.task, state.layout)
 
 
-def expert_act(es, state: EnvState, task: sim_tasks.Task):
-    """The scripted expert's action [N,7] for the current state, and its next state."""
-    return jax.vmap(lambda e, d, q, lay: sim_expert.act(task, e, d.qpos, q, lay))(es, state.data, state.q_cmd,
-                                                                                   state.layout)
+def expert_act(es, state: EnvState, task=None):
+    """The scripted expert's action [N,7] for the current state (its own task), and its next state."""
+    del task
+    return jax.vmap(lambda e, sp, d, q, lay: sim_expert.act(sp, e, d.qpos, q, lay))(es, state.task, state.data,
+                                                                                     state.q_cmd, state.layout)
 
 
 @dataclasses.dataclass(frozen=True)
 class Env:
-    """Jitted batched reset/step for one (task, cfg)."""
+    """Jitted batched reset/step for one task and cfg; the programs are shared by every task (and
+    every mix of tasks) with the same cfg: the task travels as arrays."""
 
-    task: sim_tasks.Task
+    task: object
     cfg: EnvConfig
     reset: object
     step: object
@@ -155,9 +169,18 @@ class Env:
     expert_act: object
 
 
-def make(task: sim_tasks.Task, cfg: EnvConfig = EnvConfig()) -> Env:
-    return Env(task=task, cfg=cfg,
-               reset=jax.jit(lambda keys: reset(keys, task, cfg)),
-               step=jax.jit(lambda s, a: step(s, a, task, cfg)),
-               expert_init=jax.jit(lambda keys, s: expert_init(keys, s, task)),
-               expert_act=jax.jit(lambda es, s: expert_act(es, s, task)))
+@functools.lru_cache(maxsize=None)
+def programs(cfg: EnvConfig = EnvConfig()):
+    """The jitted (reset(keys, spec), step(state, action), expert_init(keys, state),
+    expert_act(es, state)) for one cfg; `spec` a tasks.TaskSpec (one task or [N])."""
+    return (jax.jit(lambda keys, spec: reset(keys, spec, cfg)),
+            jax.jit(lambda s, a: step(s, a, None, cfg)),
+            jax.jit(lambda keys, s: expert_init(keys, s)),
+            jax.jit(lambda es, s: expert_act(es, s)))
+
+
+def make(task, cfg: EnvConfig = EnvConfig()) -> Env:
+    """task: a Task, a sequence of Tasks (one per env: pass as many keys), or a TaskSpec."""
+    spec = sim_tasks.stack_specs(task) if isinstance(task, (list, tuple)) else sim_tasks.spec(task)
+    r, s, ei, ea = programs(cfg)
+    return Env(task=task, cfg=cfg, reset=lambda keys: r(keys, spec), step=s, expert_init=ei, expert_act=ea)

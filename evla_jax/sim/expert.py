@@ -7,6 +7,8 @@ grasp depth, speed and action noise from a key, so demonstrations vary like the 
 `init(key, task, layout) -> ExpertState` and `act(task, es, qpos, q_cmd, layout) -> (action, es)`
 are pure jnp on ONE environment (vmap for batches) and read only the physics configuration, the
 last joint command and the layout: the MJX env and the MuJoCo C env call the same functions.
+The task may be a Task or a TaskSpec (arrays): the primitives of every kind are computed and the
+task's selected, so one compiled program serves every task.
 The action is the env's delta action (7): [dx, dy, dz, droll, dpitch, dyaw, gripper 1=open].
 The expert knows nothing of images or models.
 """
@@ -24,6 +26,11 @@ from evla_jax.sim import kinematics, layout as sim_layout, model as sim_model, t
 REACH_ABOVE, DESCEND, CLOSE, LIFT, CARRY, PLACE, RELEASE, RETREAT = range(8)
 PHASES = ("reach_above", "descend", "close", "lift", "carry", "place", "release", "retreat")
 CLOSE_STEPS, RELEASE_STEPS, STALL_STEPS = 4, 3, 40
+# per free body (FREE_BODIES order): the yaw period of its grasp (a cube looks the same every
+# quarter turn), and whether it is round (any yaw grasps: keep the wrist still)
+GRASP_PERIOD = np.array([np.pi / 2 if b in ("block", "block2", "d_cube") else np.pi for b in sim_model.FREE_BODIES],
+                        np.float32)
+ROUND = np.array([b in ("ball", "d_ball", "d_marble") for b in sim_model.FREE_BODIES])
 HANDLE_OFFSET = np.array(sim_model.load_model().geom("handle").pos)  # handle centre in the drawer body
 DRAWER_BODY_POS = np.array(sim_model.load_model().body("drawer").pos)  # drawer body at q = 0
 
@@ -61,55 +68,56 @@ def _wrap(a, period):
     return (a + period / 2) % period - period / 2
 
 
-def _grasp_target(task, es, qpos):
+def _is_drawer(sp):
+    return (sp.kind == sim_tasks.DRAWER_OPEN) | (sp.kind == sim_tasks.DRAWER_CLOSE)
+
+
+def _grasp_target(sp, es, qpos):
     """(grasp point [3], grasp yaw, open command) for the task's object or the drawer handle."""
     info = sim_model.scene_info()
-    if task.kind in ("drawer_open", "drawer_close"):
-        h = jnp.asarray(DRAWER_BODY_POS + HANDLE_OFFSET) + jnp.array([0.0, 1.0, 0.0]) * qpos[info.drawer_qadr]
-        return h + jnp.array([0.0, 0.0, 0.002]), jnp.float32(0.0), jnp.float32(0.5)
-    a = info.free_qadr[task.obj]
-    p = qpos[a:a + 3]
-    period = np.pi / 2 if task.obj in ("block", "block2", "d_cube") else np.pi
-    yaw = _wrap(_yaw_of(qpos[a + 3:a + 7]), period)
-    if task.obj in ("ball", "d_ball", "d_marble"):  # round: any yaw grasps, keep the wrist still
-        yaw = jnp.float32(0.0)
-    return p + jnp.array([0.0, 0.0, 1.0]) * es.grasp_dz, yaw, jnp.float32(1.0)
+    h = jnp.asarray(DRAWER_BODY_POS + HANDLE_OFFSET) + jnp.array([0.0, 1.0, 0.0]) * qpos[info.drawer_qadr]
+    p, quat = sim_tasks.body_pose_idx(qpos, sp.obj)
+    yaw = _wrap(_yaw_of(quat), jnp.asarray(GRASP_PERIOD)[sp.obj])
+    yaw = jnp.where(jnp.asarray(ROUND)[sp.obj], 0.0, yaw)
+    drawer = _is_drawer(sp)
+    grasp = jnp.where(drawer, h + jnp.array([0.0, 0.0, 0.002]), p + jnp.array([0.0, 0.0, 1.0]) * es.grasp_dz)
+    return grasp, jnp.where(drawer, 0.0, yaw), jnp.where(drawer, 0.5, 1.0).astype(jnp.float32)
 
 
-def _place_target(task, es, qpos, layout, grasp_p):
+def _place_target(sp, es, qpos, layout, grasp_p):
     """Where the eef goes down to when placing (pick_place / stack) or pulls/pushes to (drawer)."""
     info = sim_model.scene_info()
-    if task.kind == "drawer_open":
-        return grasp_p + jnp.array([0.0, 0.072, 0.0]) - jnp.array([0.0, 1.0, 0.0]) * qpos[info.drawer_qadr]
-    if task.kind == "drawer_close":
-        return grasp_p - jnp.array([0.0, 1.0, 0.0]) * (qpos[info.drawer_qadr] + 0.006)
-    if task.kind == "stack":
-        b = info.free_qadr[task.base]
-        base = qpos[b:b + 3]
-        z = base[2] + info.rest_z[task.base] + info.rest_z[task.obj] + es.grasp_dz + 0.006
-        return jnp.array([base[0], base[1], z])
-    z = info.rest_z[task.obj] + es.grasp_dz + 0.004
-    return jnp.array([layout.target_xy[0], layout.target_xy[1], z])
+    y, q = jnp.array([0.0, 1.0, 0.0]), qpos[info.drawer_qadr]
+    z_obj = sim_tasks.rest_z_idx(sp.obj)
+    base = sim_tasks.body_pose_idx(qpos, sp.base)[0]
+    stack_z = base[2] + sim_tasks.rest_z_idx(sp.base) + z_obj + es.grasp_dz + 0.006
+    pick_z = z_obj + es.grasp_dz + 0.004
+    return jnp.select(
+        [sp.kind == sim_tasks.DRAWER_OPEN, sp.kind == sim_tasks.DRAWER_CLOSE, sp.kind == sim_tasks.STACK],
+        [grasp_p + jnp.array([0.0, 0.072, 0.0]) - y * q, grasp_p - y * (q + 0.006),
+         jnp.stack([base[0], base[1], stack_z])],
+        jnp.stack([layout.target_xy[0], layout.target_xy[1], pick_z]))
 
 
-def act(task: sim_tasks.Task, es: ExpertState, qpos, q_cmd, layout: sim_layout.Layout):
-    """One expert action for one env and the expert's next state."""
+def act(task, es: ExpertState, qpos, q_cmd, layout: sim_layout.Layout):
+    """One expert action for one env (task: a Task or an unbatched TaskSpec) and the expert's next state."""
+    sp = sim_tasks.spec(task)
     info = sim_model.scene_info()
     p_cmd, R_cmd = kinematics.fk(q_cmd)
     p_meas = kinematics.fk(qpos[jnp.asarray(info.arm_qadr)])[0]
     e_cmd = kinematics.mat_to_euler(R_cmd)
-    grasp_p, yaw, g_open = _grasp_target(task, es, qpos)
-    drawer = task.kind in ("drawer_open", "drawer_close")
+    grasp_p, yaw, g_open = _grasp_target(sp, es, qpos)
+    drawer = _is_drawer(sp)
     phase = es.phase
     # the grasp point is tracked live until the gripper closes, then frozen in the carry targets
-    place_p = _place_target(task, es, qpos, layout, grasp_p)
+    place_p = _place_target(sp, es, qpos, layout, grasp_p)
     up = jnp.array([0.0, 0.0, 1.0])
     hover_p = grasp_p + up * es.hover
     lift_p = jnp.concatenate([p_cmd[:2], jnp.maximum(es.lift, p_cmd[2:])])
     carry_p = jnp.concatenate([place_p[:2], jnp.atleast_1d(es.lift)])
     retreat_p = jnp.concatenate([p_cmd[:2], jnp.atleast_1d(es.lift + 0.02)])
-    if drawer:  # drawers: pull / push at handle height, no lift
-        lift_p, carry_p = p_cmd, place_p
+    lift_p = jnp.where(drawer, p_cmd, lift_p)  # drawers: pull / push at handle height, no lift
+    carry_p = jnp.where(drawer, place_p, carry_p)
     targets = jnp.stack([hover_p, grasp_p, p_cmd, lift_p, carry_p, place_p, p_cmd, retreat_p])
     target = targets[phase]
     grip = jnp.where((phase >= CLOSE) & (phase < RELEASE), 0.0, g_open)
@@ -121,9 +129,9 @@ def act(task: sim_tasks.Task, es: ExpertState, qpos, q_cmd, layout: sim_layout.L
                        es.phase_t >= STALL_STEPS)
     advance = jnp.where((phase == CLOSE) | (phase == RELEASE), timed, reached | timed)
     nxt = jnp.where(advance, phase + 1, phase)
-    if drawer:  # after closing on the handle: carry (pull/push) straight away, skip lift and place
-        nxt = jnp.where(advance & (phase == CLOSE), CARRY, nxt)
-        nxt = jnp.where(advance & (phase == CARRY), RELEASE, nxt)
+    # drawers: after closing on the handle, carry (pull/push) straight away, skip lift and place
+    nxt = jnp.where(drawer & advance & (phase == CLOSE), CARRY, nxt)
+    nxt = jnp.where(drawer & advance & (phase == CARRY), RELEASE, nxt)
     nxt = jnp.minimum(nxt, RETREAT)
     step = es.speed * jnp.where((phase == DESCEND) | (phase == PLACE), 0.6, 1.0)
     dp = err * jnp.minimum(1.0, step / (jnp.linalg.norm(err) + 1e-9))

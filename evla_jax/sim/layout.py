@@ -1,7 +1,9 @@
 """Per-episode randomness of a task: where things start, how the scene looks, how the mover moves.
 
-`sample_layout(key, task)` is pure jnp and jittable (the task is static); both the MJX env and
-the MuJoCo C env draw their episodes from it, so one key gives the same episode on both paths.
+`sample_layout(key, task)` is pure jnp and jittable; the task (a Task, or a TaskSpec of arrays) is
+data, not program structure: every kind's layout is drawn and the task's selected, so one compiled
+program serves every task. Both the MJX env and the MuJoCo C env draw their episodes from it, so
+one key gives the same episode on both paths.
 The appearance part only feeds the renderer; physics never sees colours, light or the camera.
 Nothing here steps physics.
 """
@@ -92,11 +94,13 @@ def _yaw_quat(yaw):
     return jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
 
 
-def _place(qpos, body: str, xy, yaw):
-    info = sim_model.scene_info()
-    a = info.free_qadr[body]
-    qpos = qpos.at[a:a + 3].set(jnp.array([xy[0], xy[1], info.rest_z[body] + 0.0005]))
-    return qpos.at[a + 3:a + 7].set(_yaw_quat(yaw))
+def _place(qpos, body, xy, yaw):
+    """Put a free body (a name, or its index in FREE_BODIES, possibly traced) upright at xy, yawed."""
+    idx = sim_model.FREE_BODIES.index(body) if isinstance(body, str) else body
+    a = jnp.asarray(sim_tasks.body_tables()["qadr"])[idx]
+    z = sim_tasks.rest_z_idx(idx) + 0.0005
+    pose = jnp.concatenate([jnp.stack([xy[0], xy[1], z]), _yaw_quat(yaw)])
+    return jax.lax.dynamic_update_slice(qpos, pose.astype(qpos.dtype), (a,))
 
 
 def _rot_small(k, scale):
@@ -123,14 +127,13 @@ def _random_appearance(key) -> Appearance:
     )
 
 
-def _clutter(key, qpos, task, keep_out):
+def _clutter(key, qpos, drawer, keep_out):
     """Place all distractors on free grid spots: away from `keep_out` points [K,2] and the base."""
     grid = jnp.asarray(GRID)
     d_keep = jnp.min(jnp.linalg.norm(grid[:, None] - keep_out[None], axis=-1), axis=1)
     ok = (d_keep > 0.075) & (jnp.linalg.norm(grid, axis=1) > 0.13)
     cab = (grid[:, 0] > 0.13) & (grid[:, 0] < 0.31) & (grid[:, 1] < -0.15)
-    if task.kind.startswith("drawer"):
-        cab = cab | ((grid[:, 0] > 0.13) & (grid[:, 0] < 0.31) & (grid[:, 1] < -0.05))
+    cab = cab | (drawer & (grid[:, 0] > 0.13) & (grid[:, 0] < 0.31) & (grid[:, 1] < -0.05))
     ok = ok & ~cab
     k1, k2, k3 = jax.random.split(key, 3)
     order = jnp.argsort(jnp.where(ok, jax.random.uniform(k1, (grid.shape[0],)), 2.0))
@@ -141,8 +144,9 @@ def _clutter(key, qpos, task, keep_out):
     return qpos
 
 
-def sample_layout(key, task: sim_tasks.Task) -> Layout:
-    """One episode's layout of `task` from `key` (deterministic per key)."""
+def sample_layout(key, task) -> Layout:
+    """One episode's layout of `task` (a Task or an unbatched TaskSpec) from `key` (deterministic per key)."""
+    sp = sim_tasks.spec(task)
     info = sim_model.scene_info()
     ks = jax.random.split(key, 10)
     qpos = jnp.asarray(sim_model.parked_qpos(), jnp.float32)
@@ -150,39 +154,35 @@ def sample_layout(key, task: sim_tasks.Task) -> Layout:
     qpos = qpos.at[jnp.asarray(info.arm_qadr)].set(arm)
     qpos = qpos.at[jnp.asarray(info.finger_qadr)].set(sim_model.FINGER_OPEN)
     lo, hi = jnp.array([OBJ_X[0], OBJ_Y[0]]), jnp.array([OBJ_X[1], OBJ_Y[1]])
-    start = jax.random.uniform(ks[1], (2,), minval=lo, maxval=hi)
+    pick, stack = sp.kind == sim_tasks.PICK_PLACE, sp.kind == sim_tasks.STACK
+    drawer = ~(pick | stack)
     yaw = jax.random.uniform(ks[2], (), minval=-np.pi / 4, maxval=np.pi / 4)
-    drawer = jax.random.uniform(ks[3], (), minval=0.0, maxval=0.005)
-    if task.kind == "pick_place":
-        target = start + sim_tasks.PLACE_DISTANCE * jnp.asarray(sim_tasks.DIRECTIONS[task.direction])
-        qpos = _place(qpos, task.obj, start, yaw)
-        keep = jnp.stack([start, target, (start + target) / 2])
-    elif task.kind == "stack":
-        side = jnp.where(jax.random.bernoulli(ks[4]), 1.0, -1.0)
-        jit = jax.random.uniform(ks[5], (2, 2), minval=-0.012, maxval=0.012)
-        start = jnp.array([0.19, 0.06 * side]) + jit[0]
-        target = jnp.array([0.19, -0.06 * side]) + jit[1]
-        qpos = _place(qpos, task.obj, start, yaw)
-        qpos = _place(qpos, task.base, target, jax.random.uniform(ks[6], (), minval=-0.3, maxval=0.3))
-        keep = jnp.stack([start, target, (start + target) / 2])
-    else:
-        if task.kind == "drawer_close":
-            drawer = jax.random.uniform(ks[3], (), minval=0.055, maxval=0.075)
-        start = target = jnp.zeros(2)
-        keep = jnp.zeros((3, 2))
-    qpos = qpos.at[info.drawer_qadr].set(drawer)
-    if task.distractors == "static":
-        qpos = _clutter(ks[7], qpos, task, keep)
-    if task.distractors == "dynamic":
-        km = jax.random.split(ks[8], 4)
-        center = jnp.array([jax.random.uniform(km[0], minval=0.30, maxval=0.42), 0.0,
-                            jax.random.uniform(km[1], minval=0.10, maxval=0.20)])
-        amp = jnp.array([0.04, 0.32, 0.03])
-        freq = jax.random.uniform(km[2], minval=0.12, maxval=0.3)
-        phase = jax.random.uniform(km[3], minval=0.0, maxval=2 * np.pi)
-    else:
-        center, amp, freq, phase = jnp.asarray(MOVER_PARK), jnp.zeros(3), jnp.float32(0.0), jnp.float32(0.0)
-    look = _random_appearance(ks[9]) if task.appearance else default_appearance()
+    # pick_place: the object anywhere in the pick area, the target PLACE_DISTANCE along the direction
+    p_start = jax.random.uniform(ks[1], (2,), minval=lo, maxval=hi)
+    p_target = p_start + sim_tasks.PLACE_DISTANCE * sp.direction
+    # stack: the object and the base on either side of the centre line
+    side = jnp.where(jax.random.bernoulli(ks[4]), 1.0, -1.0)
+    jit = jax.random.uniform(ks[5], (2, 2), minval=-0.012, maxval=0.012)
+    s_start = jnp.array([0.19, 0.06]) * jnp.array([1.0, side]) + jit[0]
+    s_target = jnp.array([0.19, -0.06]) * jnp.array([1.0, side]) + jit[1]
+    start = jnp.where(pick, p_start, jnp.where(stack, s_start, 0.0))
+    target = jnp.where(pick, p_target, jnp.where(stack, s_target, 0.0))
+    qpos = jnp.where(drawer, qpos, _place(qpos, sp.obj, start, yaw))
+    base_yaw = jax.random.uniform(ks[6], (), minval=-0.3, maxval=0.3)
+    qpos = jnp.where(stack, _place(qpos, sp.base, target, base_yaw), qpos)
+    keep = jnp.where(drawer, 0.0, jnp.stack([start, target, (start + target) / 2]))
+    u = jax.random.uniform(ks[3], ())  # the drawer: nearly shut, or open 5.5-7.5 cm to close
+    drawer_q = jnp.where(sp.kind == sim_tasks.DRAWER_CLOSE, 0.055 + 0.02 * u, 0.005 * u)
+    qpos = qpos.at[info.drawer_qadr].set(drawer_q)
+    qpos = jnp.where(sp.distractors == 1, _clutter(ks[7], qpos, drawer, keep), qpos)
+    km = jax.random.split(ks[8], 4)
+    dyn = sp.distractors == 2
+    center = jnp.where(dyn, jnp.array([jax.random.uniform(km[0], minval=0.30, maxval=0.42), 0.0,
+                                       jax.random.uniform(km[1], minval=0.10, maxval=0.20)]), jnp.asarray(MOVER_PARK))
+    amp = jnp.where(dyn, jnp.array([0.04, 0.32, 0.03]), 0.0)
+    freq = jnp.where(dyn, jax.random.uniform(km[2], minval=0.12, maxval=0.3), 0.0)
+    phase = jnp.where(dyn, jax.random.uniform(km[3], minval=0.0, maxval=2 * np.pi), 0.0)
+    look = jax.tree.map(lambda r, d: jnp.where(sp.appearance, r, d), _random_appearance(ks[9]), default_appearance())
     return Layout(qpos0=qpos, start_xy=start, target_xy=target, mover_center=center, mover_amp=amp,
                   mover_freq=jnp.float32(freq), mover_phase=jnp.float32(phase), appearance=look)
 

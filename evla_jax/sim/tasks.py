@@ -8,17 +8,23 @@ Suites (paper Section IV and Table III):
 - "static_distractors": the "real" tasks with clutter re-arranged every episode.
 - "dynamic_distractor": the "real" tasks with a body sweeping through the scene during the episode.
 
-A `Task` is a static, hashable description (jit treats it as a constant); per-episode randomness
-lives in `layout.Layout`. `success(task, layout, qpos)` is pure jnp on one environment and is the
-single predicate both the MJX and the MuJoCo C paths use. Nothing here steps physics or renders.
+A `Task` is the user-facing, hashable description. Inside the env it becomes a `TaskSpec`: the same
+facts as arrays (kind, object and base ids, direction, distractor mode, appearance flag, max_steps),
+so ONE jitted program serves every task of every suite and a batch may mix tasks (`spec`,
+`stack_specs`). Per-episode randomness lives in `layout.Layout`. `success(task, start_xy, qpos)`
+(a Task or a TaskSpec) is pure jnp on one environment and is the single predicate both the MJX and
+the MuJoCo C paths use. Nothing here steps physics or renders.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, Tuple
+import functools
+from typing import Dict, Sequence, Tuple, Union
 
+import jax
 import jax.numpy as jnp
+import numpy as np
 
 from evla_jax.sim import kinematics, model as sim_model
 
@@ -30,6 +36,9 @@ SUCCESS_ALONG = 0.05  # m of displacement along the direction that counts as pla
 SUCCESS_PERP = 0.05
 DRAWER_OPEN_Q = 0.05  # m the drawer must be pulled out
 DRAWER_CLOSED_Q = 0.01
+KINDS = ("pick_place", "stack", "drawer_open", "drawer_close")
+PICK_PLACE, STACK, DRAWER_OPEN, DRAWER_CLOSE = range(4)
+DISTRACTOR_MODES = ("none", "static", "dynamic")
 OBJECT_TEXT = {"block": "block", "ball": "ball", "rock": "rock", "block2": "blue block",
                "d_cube": "green cube", "d_ball": "purple ball"}
 
@@ -119,6 +128,78 @@ def get_task(name: str) -> Task:
     raise ValueError(f"task {name!r}: use one of {[t.suite + '/' + t.name for t in suite(s or 'real')]}")
 
 
+# ---------------------------------------------------------------- tasks as arrays
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """A task as arrays (leading batch axes allowed): kind (index into KINDS), obj / base (indices
+    into model.FREE_BODIES; 0 where unused), direction [2] (pick_place; zeros otherwise),
+    distractors (index into DISTRACTOR_MODES), appearance (bool), max_steps (int32)."""
+
+    kind: jax.Array
+    obj: jax.Array
+    base: jax.Array
+    direction: jax.Array
+    distractors: jax.Array
+    appearance: jax.Array
+    max_steps: jax.Array
+
+
+def _spec_np(task: Task) -> dict:
+    bodies = sim_model.FREE_BODIES
+    return dict(kind=np.int32(KINDS.index(task.kind)), obj=np.int32(bodies.index(task.obj) if task.obj else 0),
+                base=np.int32(bodies.index(task.base) if task.base else 0),
+                direction=np.asarray(DIRECTIONS.get(task.direction, (0.0, 0.0)), np.float32),
+                distractors=np.int32(DISTRACTOR_MODES.index(task.distractors)),
+                appearance=np.bool_(task.appearance), max_steps=np.int32(task.max_steps))
+
+
+def spec(task: Union[Task, TaskSpec]) -> TaskSpec:
+    """The arrays of a Task (a TaskSpec passes through)."""
+    if isinstance(task, TaskSpec):
+        return task
+    if not isinstance(task, Task):
+        raise TypeError(f"task {task!r}: pass a tasks.Task (tasks.get_task(name)) or a tasks.TaskSpec")
+    return TaskSpec(**{k: jnp.asarray(v) for k, v in _spec_np(task).items()})
+
+
+def stack_specs(tasks: Sequence[Task]) -> TaskSpec:
+    """One TaskSpec [N] for a batch of tasks (a batch may mix tasks and suites)."""
+    rows = [_spec_np(t) for t in tasks]
+    if not rows:
+        raise ValueError("stack_specs got no tasks: pass at least one tasks.Task")
+    return TaskSpec(**{k: jnp.asarray(np.stack([r[k] for r in rows])) for k in rows[0]})
+
+
+def batch_spec(task: Union[Task, TaskSpec], n: int) -> TaskSpec:
+    """A TaskSpec [n]: one task broadcast, or a TaskSpec already [n] (checked)."""
+    sp = spec(task)
+    if sp.kind.ndim == 0:
+        return jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), sp)
+    if sp.kind.shape[0] != n:
+        raise ValueError(f"TaskSpec of batch {sp.kind.shape[0]} for {n} envs: pass one task or a spec of {n}")
+    return sp
+
+
+@functools.lru_cache(maxsize=None)
+def body_tables() -> Dict[str, np.ndarray]:
+    """Per free body (model.FREE_BODIES order): qpos address, rest height."""
+    info = sim_model.scene_info()
+    return {"qadr": np.array([info.free_qadr[b] for b in sim_model.FREE_BODIES], np.int32),
+            "rest_z": np.array([info.rest_z[b] for b in sim_model.FREE_BODIES], np.float32)}
+
+
+def body_pose_idx(qpos, idx):
+    """(position [3], quaternion [4]) of free body number idx (traced) in qpos."""
+    a = jnp.asarray(body_tables()["qadr"])[idx]
+    return jax.lax.dynamic_slice(qpos, (a,), (3,)), jax.lax.dynamic_slice(qpos, (a + 3,), (4,))
+
+
+def rest_z_idx(idx):
+    return jnp.asarray(body_tables()["rest_z"])[idx]
+
+
 # ---------------------------------------------------------------- success predicates (one env, jnp)
 
 def body_pos(qpos, body: str):
@@ -145,21 +226,26 @@ def on_board(qpos, body: str, tol: float = 0.012):
     return body_pos(qpos, body)[2] < info.rest_z[body] + tol
 
 
-def success(task: Task, start_xy, qpos):
-    """Whether `task` is done in configuration `qpos` ([nq]); `start_xy` is the object's start (layout)."""
+def _held_idx(qpos, idx):
+    closed = jnp.all(fingers(qpos) < 0.8 * sim_model.FINGER_OPEN)
+    return closed & (jnp.linalg.norm(eef_pos(qpos) - body_pose_idx(qpos, idx)[0]) < 0.035)
+
+
+def success(task: Union[Task, TaskSpec], start_xy, qpos):
+    """Whether `task` (a Task or an unbatched TaskSpec) is done in configuration `qpos` ([nq]);
+    `start_xy` is the object's start (layout). Every kind is evaluated, the task's kind selected."""
+    sp = spec(task)
     info = sim_model.scene_info()
-    if task.kind == "pick_place":
-        u = jnp.asarray(DIRECTIONS[task.direction])
-        d = body_pos(qpos, task.obj)[:2] - start_xy
-        along, perp = d @ u, jnp.abs(d[0] * u[1] - d[1] * u[0])
-        return (along >= SUCCESS_ALONG) & (perp <= SUCCESS_PERP) & on_board(qpos, task.obj) & ~held(qpos, task.obj)
-    if task.kind == "stack":
-        top, base = body_pos(qpos, task.obj), body_pos(qpos, task.base)
-        base_top = base[2] + info.rest_z[task.base]  # the base's upper face, for an upright box
-        resting = jnp.abs(top[2] - (base_top + info.rest_z[task.obj])) < 0.012
-        return ((jnp.linalg.norm(top[:2] - base[:2]) < 0.025) & resting & on_board(qpos, task.base)
-                & ~held(qpos, task.obj))
+    obj, z_obj = body_pose_idx(qpos, sp.obj)[0], rest_z_idx(sp.obj)
+    base, z_base = body_pose_idx(qpos, sp.base)[0], rest_z_idx(sp.base)
+    not_held = ~_held_idx(qpos, sp.obj)
+    u = sp.direction
+    d = obj[:2] - start_xy
+    along, perp = d @ u, jnp.abs(d[0] * u[1] - d[1] * u[0])
+    placed = (along >= SUCCESS_ALONG) & (perp <= SUCCESS_PERP) & (obj[2] < z_obj + 0.012) & not_held
+    base_top = base[2] + z_base  # the base's upper face, for an upright box
+    resting = jnp.abs(obj[2] - (base_top + z_obj)) < 0.012
+    stacked = (jnp.linalg.norm(obj[:2] - base[:2]) < 0.025) & resting & (base[2] < z_base + 0.012) & not_held
     q = qpos[info.drawer_qadr]
-    if task.kind == "drawer_open":
-        return q >= DRAWER_OPEN_Q
-    return q <= DRAWER_CLOSED_Q
+    return jnp.select([sp.kind == PICK_PLACE, sp.kind == STACK, sp.kind == DRAWER_OPEN],
+                      [placed, stacked, q >= DRAWER_OPEN_Q], q <= DRAWER_CLOSED_Q)

@@ -72,3 +72,37 @@ def test_mjx_gripper_grasps_and_lifts(rollouts):
 def test_step_outputs(rollouts):
     assert rollouts["imgs"].shape == (STEPS, N, SIZE, SIZE, 3) and rollouts["imgs"].dtype == np.uint8
     assert rollouts["props"].shape == (STEPS, N, 8)
+
+
+def test_one_mjx_program_for_every_task():
+    """env.make for a second and a third task (other kinds, suites, objects) reuses the first
+    task's executables: no compilation (jax.monitoring counts them), and a mixed batch runs too."""
+    cfg = sim_env.EnvConfig(image_size=16)
+    count = {"n": 0, "on": False}
+
+    def listen(event, duration, **kw):
+        if count["on"] and event == "/jax/core/compile/backend_compile_duration":
+            count["n"] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    keys = jax.random.split(jax.random.key(0), 2)
+
+    def run(task):
+        e = sim_env.make(task, cfg)
+        s, _ = e.reset(keys)
+        es = e.expert_init(keys, s)
+        a, es = e.expert_act(es, s)
+        s, obs, done, ok = e.step(s, a)
+        return s, obs
+
+    run(tasks.get_task("pick_block_left"))
+    count["on"] = True
+    try:
+        run(tasks.get_task("ood_env/open_drawer"))
+        s, obs = run([tasks.get_task("static_distractors/stack_block_on_block2"),
+                      tasks.get_task("dynamic_distractor/pick_rock_right")])
+    finally:
+        count["on"] = False
+    assert count["n"] == 0, f"{count['n']} compilations for new tasks"
+    assert obs["image"].shape == (2, 16, 16, 3)
+    assert s.task.kind.tolist() == [tasks.STACK, tasks.PICK_PLACE]

@@ -1,5 +1,6 @@
-"""The ray-cast renderer against MuJoCo's own: C ray casting per pixel, and the OpenGL renderer
-(segmentation, depth, flat colours) where an OpenGL backend (OSMesa / EGL) is available."""
+"""The analytic ray caster against MuJoCo's own: C ray casting per pixel (geom ids, depth), and the
+OpenGL renderer (segmentation, depth, flat colours) for the third-person and the wrist camera where
+an OpenGL backend (OSMesa / EGL) is available; hand-computed intersections per primitive type."""
 
 import os
 import subprocess
@@ -63,6 +64,10 @@ import sys, numpy as np, mujoco
 from evla_jax.sim import model as sim_model
 qpos, H, W, out = np.load(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 m = sim_model.load_model()
+if len(sys.argv) > 5:  # move the camera: pos (3), quat (4), fovy
+    c = np.array([float(x) for x in sys.argv[5:13]]); i = m.camera("phone").id
+    m.cam_pos[i], m.cam_quat[i], m.cam_fovy[i] = c[:3], c[3:7], c[7]
+    m.vis.map.znear = 0.001  # the fingers are 3-5 cm from the wrist camera
 d = mujoco.MjData(m); d.qpos[:] = qpos; mujoco.mj_forward(m, d)
 r = mujoco.Renderer(m, H, W)
 r.enable_segmentation_rendering(); r.update_scene(d, camera="phone"); s = r.render()
@@ -73,15 +78,16 @@ np.savez(out, seg=seg, rgb=r2.render())
 """
 
 
-def _gl_render(qpos, tmp_path):
-    """MuJoCo's OpenGL renderer in a subprocess (MUJOCO_GL must be set before mujoco is imported)."""
+def _gl_render(qpos, tmp_path, camera=()):
+    """MuJoCo's OpenGL renderer in a subprocess (MUJOCO_GL must be set before mujoco is imported);
+    camera: () for the scene's camera, or pos (3) + quat (4) + fovy to move it."""
     np.save(tmp_path / "qpos.npy", qpos)
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "osmesa"),
                PYOPENGL_PLATFORM=os.environ.get("PYOPENGL_PLATFORM", os.environ.get("MUJOCO_GL", "osmesa")))
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     r = subprocess.run([sys.executable, "-c", _GL_SCRIPT, str(tmp_path / "qpos.npy"), str(H), str(W),
-                        str(tmp_path / "gl.npz")], env=env, capture_output=True, text=True, timeout=300)
+                        str(tmp_path / "gl.npz"), *[repr(float(c)) for c in camera]], env=env, capture_output=True, text=True, timeout=300)
     if r.returncode != 0:
         if "GL" in r.stderr or "osmesa" in r.stderr.lower() or "egl" in r.stderr.lower():
             pytest.skip(f"no MuJoCo OpenGL backend (apt-get install libosmesa6): {r.stderr[-300:]}")
@@ -113,3 +119,91 @@ def test_shaded_image_properties(scene):
     expect = np.asarray(look.geom_rgb[info.geom_ids["board"]]) * (float(look.ambient) + float(look.light) * n_l)
     np.testing.assert_allclose(img[board].mean(0), np.clip(expect, 0, 1) * 255, atol=2.0)
     assert (img[seg < 0] == np.round(np.array(render.BACKGROUND) * 255)).all()
+
+
+def _wrist_state():
+    """The expert's grasp approach: the eef 5 cm above the rock, so the wrist camera sees the fingers,
+    the rock, the board and a distractor."""
+    from evla_jax.sim import kinematics
+    m = sim_model.load_model()
+    info = sim_model.scene_info()
+    task = tasks.get_task("static_distractors/pick_rock_left")
+    lay = layout.sample_layout(jax.random.key(5), task)
+    q = np.array(lay.qpos0)
+    rock = q[info.free_qadr["rock"]:info.free_qadr["rock"] + 3]
+    arm = kinematics.ik(jnp.asarray(rock + [0.0, 0.0, 0.05]), jnp.eye(3), jnp.asarray(layout.home_joints()), iters=50)
+    q[list(info.arm_qadr)] = np.asarray(arm)
+    d = mujoco.MjData(m)
+    d.qpos[:] = q
+    mujoco.mj_forward(m, d)
+    return m, d, lay.appearance
+
+
+def test_wrist_camera_matches_mujoco_opengl(tmp_path):
+    m, d, look = _wrist_state()
+    eef = m.site("eef").id
+    p, R = d.site_xpos[eef].copy(), d.site_xmat[eef].reshape(3, 3).copy()
+    cam_p, cam_R = (np.asarray(x) for x in render.wrist_camera(jnp.asarray(p), jnp.asarray(R)))
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, cam_R.ravel())
+    gx, gm = jnp.asarray(d.geom_xpos), jnp.asarray(d.geom_xmat.reshape(-1, 3, 3))
+    seg, _ = render.segmentation(None, gx, gm, look, H, W, cam_pos=jnp.asarray(cam_p), cam_mat=jnp.asarray(cam_R),
+                                 fovy=render.WRIST_FOVY)
+    seg = np.asarray(seg)
+    info = sim_model.scene_info()
+    assert {info.geom_ids[n] for n in ("finger_l", "finger_r", "rock", "board")} <= set(seg.ravel().tolist())
+    gl_seg, gl_rgb = _gl_render(np.array(d.qpos), tmp_path, [*cam_p, *quat, render.WRIST_FOVY])
+    assert (gl_seg == seg).mean() > 0.98
+    # the wrist image of render_wrist: the camera from the arm's forward kinematics, flat colours
+    from evla_jax.sim import kinematics
+    qa = jnp.asarray(d.qpos[list(info.arm_qadr)], jnp.float32)
+    fk_p, fk_R = kinematics.fk(qa)
+    np.testing.assert_allclose(np.asarray(fk_p), p, atol=1e-4)
+    ours = np.asarray(render.render_wrist(None, gx, gm, look, fk_p, fk_R, H, W, flat=True)).astype(float)
+    same = (gl_seg == seg) & (seg >= 0)
+    assert np.abs(ours - gl_rgb.astype(float))[same].mean() < 3.0
+
+
+def _one_geom_scene(kind):
+    """Poses of the scene with every geom far away except one at the origin, rotated."""
+    G = sim_model.scene_info().ngeom
+    gx = np.full((G, 3), 50.0, np.float32)
+    gm = np.tile(np.eye(3, dtype=np.float32), (G, 1, 1))
+    gid = sim_model.scene_info().geom_ids[kind]
+    gx[gid] = 0.0
+    c, s = np.cos(0.3), np.sin(0.3)
+    gm[gid] = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32)  # a yaw of 0.3 rad
+    return gid, gx, gm
+
+
+@pytest.mark.parametrize("kind", ["ball", "block", "mover"])
+def test_primitive_depth_by_hand(kind):
+    """A camera 0.5 m above one geom (yawed 0.3 rad) looking straight down: the centre pixel sees that
+    geom at depth 0.5 - its top (sphere r, box half height, capsule along z: r + half length)."""
+    gid, gx, gm = _one_geom_scene(kind)
+    r, s1, s2 = (float(v) for v in sim_model.load_model().geom_size[gid])
+    top = {"ball": r, "block": s2, "mover": r + s1}[kind]
+    seg, dist = render.segmentation(None, jnp.asarray(gx), jnp.asarray(gm), layout.default_appearance(), 9, 9,
+                                    cam_pos=jnp.array([0.0, 0.0, 0.5]), cam_mat=jnp.eye(3), fovy=10.0)
+    assert int(seg[4, 4]) == gid
+    np.testing.assert_allclose(float(dist[4, 4]), 0.5 - top, rtol=1e-5)
+    assert int(seg[0, 0]) == -1  # a 10 degree view at 0.5 m: the corners see past a 2-12 cm geom
+
+
+def test_cylinder_and_box_intersections_by_hand():
+    """The cylinder (no geom of this scene uses one) and box routines on hand cases: a ray down the
+    axis meets the cap at 1 - h, a ray from the side meets the wall at 1 - r, a ray that passes
+    beside misses; a box rotated 90 degrees about z swaps its x and y extents."""
+    I = jnp.eye(3)[None]
+    x = jnp.zeros((1, 3))
+    size = jnp.array([[0.1, 0.2, 0.0]])
+    rays = jnp.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    origins = [jnp.array([0.0, 0.0, 1.0]), jnp.array([1.0, 0.0, 0.0]), jnp.array([1.0, 0.0, 0.25])]
+    got = [float(render._hit_cylinder(list(o), [rays[i:i + 1, j] for j in range(3)], x, I, size)[0, 0])
+           for i, o in enumerate(origins)]
+    np.testing.assert_allclose(got[:2], [0.8, 0.9], rtol=1e-6)
+    assert got[2] >= render._INF
+    Rz = jnp.array([[[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]])
+    box = jnp.array([[0.3, 0.1, 0.05]])
+    t = render._hit_box([1.0, 0.0, 0.0], [jnp.array([-1.0]), jnp.array([0.0]), jnp.array([0.0])], x, Rz, box)
+    np.testing.assert_allclose(float(t[0, 0]), 1.0 - 0.1, rtol=1e-6)  # world x sees the box's local y half size
