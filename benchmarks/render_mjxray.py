@@ -10,7 +10,6 @@ import types
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 from mujoco import mjx
 
 from evla_jax.sim import layout as sim_layout, model as sim_model
