@@ -41,7 +41,7 @@ def stage_render(a, rec, budget):
     from evla_jax.sim import kinematics, layout, model as sim_model, render, tasks
     from mujoco import mjx
 
-    t_end = time.monotonic() + budget
+    del budget  # a handful of images: it always runs to the end
     cpu = jax.devices("cpu")[0]
     m = sim_model.load_model()
     info = sim_model.scene_info()
@@ -86,8 +86,8 @@ def stage_render(a, rec, budget):
                         diffs[kind].append((np.abs(x - y).mean(), (np.abs(x - y).max(-1) > 30).mean()))
                 gx, gm, look, q = states[1]
                 t_new = _cpu_times(lambda: jax.block_until_ready(new(gx, gm, look)), 5)
-                t_old = _cpu_times(lambda: jax.block_until_ready(old(gx, gm, look)), 2, rounds=3) \
-                    if time.monotonic() < t_end else (None, None)
+                # the old renderer is timed whatever the budget says: it is the number this stage is for
+                t_old = _cpu_times(lambda: jax.block_until_ready(old(gx, gm, look)), 2, rounds=3)
                 row = dict(stage="render", what="image_ms_side_by_side", image_size=size, cores=1,
                            new_ms_wall=t_new[0], new_ms_cpu=t_new[1], old_ms_wall=t_old[0], old_ms_cpu=t_old[1],
                            physics_control_step_ms_cpu=phys_c, new_over_physics=t_new[1] / phys_c)
