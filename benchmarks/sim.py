@@ -1,13 +1,18 @@
-"""Environment steps per second of the arm's twin, with and without rendering: MJX (vmapped,
-jitted, lax.scan over control steps) on the accelerator or XLA CPU, side by side with MuJoCo C
-(`mujoco.rollout`) on one CPU core. One env step = one 10 Hz control step = 25 physics steps
-(+ IK + success check + the image when rendering). Actions come from the scripted expert.
+"""The arm's twin at speed, every row in one run: the renderer (old vs new, CPU), MJX rendered
+env-steps/s (N x image size), the compile time of the whole suite, MuJoCo C + the new renderer on
+1 and 2 cores, expert success per task (MJX and MuJoCo C), MJX vs MuJoCo C on a short rollout,
+and the physics cost (contact pairs, solver settings on MuJoCo C).
 
-  python benchmarks/sim.py --platform cpu                       # here: MuJoCo C + small MJX
-  python benchmarks/sim.py --platform gpu --n 1 64 1024 4096    # on the GPU machine (MJX),
-                                                                # plus MuJoCo C on one core
-Prints a table and appends a record (card, command, date, numbers) to
-benchmarks/results/sim_<platform>.json, written atomically. Measures only; asserts nothing.
+  python benchmarks/sim.py --quick                  # CPU rehearsal: small N, few steps (minutes)
+  python benchmarks/sim.py --platform gpu           # the GPU run: every stage, < 8 min on an H100
+
+One env step = one 10 Hz control step: 25 physics substeps + IK + success predicate + the image.
+Actions come from the scripted expert; MJX batches mix tasks (all suites cycled over the envs),
+and every task of every suite runs through ONE compiled program per (N, image size).
+Each stage has a time budget (--budget_s scales them); a row that would not fit is recorded as
+skipped. The record (card, command, date, rows) is rewritten atomically after every row in
+benchmarks/results/sim_<platform>[_quick].json, so a cut run keeps what it measured.
+Measures only; asserts nothing.
 """
 
 from __future__ import annotations
@@ -21,129 +26,133 @@ import sys
 import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import sim_stages as S  # noqa: E402
+
+# stage -> seconds (GPU run); --quick uses the same order with small sizes
+BUDGET = {"render": 40, "compile": 90, "mjx": 180, "cpu": 40, "expert": 45, "agree": 15, "physics": 20}
+STAGES = tuple(BUDGET)
 
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--platform", choices=["cpu", "gpu"], default="cpu")
-    p.add_argument("--n", type=int, nargs="+", default=None,
-                   help="MJX env counts (default cpu: 1 8; gpu: 1 64 1024 4096)")
-    p.add_argument("--c_n", type=int, nargs="+", default=[1, 64], help="MuJoCo C env counts (one core)")
-    p.add_argument("--image_size", type=int, default=64)
-    p.add_argument("--steps", type=int, default=20, help="timed control steps per case")
-    p.add_argument("--task", default="pick_block_away")
-    p.add_argument("--no_render_n", type=int, nargs="*", default=[], help="MJX env counts also timed without images")
-    p.add_argument("--skip_c", action="store_true")
-    p.add_argument("--skip_mjx", action="store_true")
+    p.add_argument("--platform", choices=["cpu", "gpu"], default=None, help="default: gpu if jax sees one")
+    p.add_argument("--quick", action="store_true", help="small N and few steps (the CPU rehearsal)")
+    p.add_argument("--stages", nargs="+", default=list(STAGES), choices=STAGES)
+    p.add_argument("--budget_scale", type=float, default=1.0, help="multiply every stage budget")
+    p.add_argument("--n", type=int, nargs="+", default=None, help="MJX env counts (gpu: 4096 1024 64 1)")
+    p.add_argument("--sizes", type=int, nargs="+", default=None, help="image sizes (64 128)")
+    p.add_argument("--steps", type=int, default=None, help="timed control steps per MJX row (gpu 20)")
+    p.add_argument("--expert_episodes", type=int, default=None, help="episodes per task in the expert stage")
+    p.add_argument("--skip_mjx", action="store_true", help="no MJX stages (a CPU host too busy to compile MJX)")
     p.add_argument("--out", default=None)
     p.add_argument("--no-write", action="store_true")
     a = p.parse_args(argv)
-    a.n = a.n or ([1, 8] if a.platform == "cpu" else [1, 64, 1024, 4096])
-    if min(a.n + a.c_n) < 1 or a.steps < 1:
-        p.error("--n, --c_n and --steps must be >= 1")
+    q = a.quick
+    a.n = a.n or ([2, 1] if q else [4096, 1024, 64, 1])
+    a.sizes = a.sizes or ([16, 32] if q else [64, 128])
+    a.steps = a.steps or (2 if q else 20)
+    a.expert_episodes = a.expert_episodes or (2 if q else 16)
+    if min(a.n) < 1 or a.steps < 1 or min(a.sizes) < 8:
+        p.error("--n and --steps must be >= 1, --sizes >= 8")
     return a
 
 
-def bench_mjx(task, n, size, steps, render):
-    import jax
+class Recorder:
+    """Holds the record and rewrites it (atomically) after every row."""
 
-    from evla_jax.sim import env as sim_env
+    def __init__(self, a, path):
+        self.a, self.path, self.rows = a, path, []
+        self.record = None
 
-    cfg = sim_env.EnvConfig(image_size=size, render=render)
-    e = sim_env.make(task, cfg)
+    def start(self, meta):
+        self.record = dict(meta, rows=self.rows)
+        self.old = []
+        if self.path and os.path.exists(self.path):
+            with open(self.path) as f:
+                self.old = json.load(f)
 
-    @jax.jit
-    def rollout(state, es):
-        def body(carry, _):
-            s, es = carry
-            a, es = sim_env.expert_act(es, s, task)
-            s, o, d, ok = sim_env.step(s, a, task, cfg)
-            return (s, es), (o["image"][:, 0, 0] if render else o["proprio"][:, 0])
-        (s, es), _ = jax.lax.scan(body, (state, es), None, length=steps)
-        return s, es
+    def add(self, row):
+        self.rows.append(row)
+        print(json.dumps(row), flush=True)
+        self.flush()
 
-    keys = jax.random.split(jax.random.key(0), n)
-    state, _ = e.reset(keys)
-    es = e.expert_init(keys, state)
-    t0 = time.perf_counter()
-    jax.block_until_ready(rollout(state, es))
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(rollout(state, es))
-    dt = time.perf_counter() - t0
-    return dict(backend="mjx", n=n, render=render, image_size=size if render else 0, steps=steps,
-                seconds=dt, env_steps_per_s=n * steps / dt, first_call_s=compile_s)
-
-
-def bench_c(task, n, size, steps, render):
-    import jax
-
-    with jax.default_device(jax.devices("cpu")[0]):  # the CPU path's jnp parts stay on the CPU
-        return _bench_c(task, n, size, steps, render)
-
-
-def _bench_c(task, n, size, steps, render):
-    import jax
-
-    from evla_jax.sim import cpu_env
-
-    env = cpu_env.CpuEnv(task, n, image_size=size, render=render, nthread=1)
-    env.reset(jax.random.split(jax.random.key(0), n))
-    env.expert_init(jax.random.split(jax.random.key(1), n))
-    env.step(env.expert_action())  # warm-up: compiles the jnp parts
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        a = env.expert_action()
-        env.step(a)
-    dt = time.perf_counter() - t0
-    env.close()
-    return dict(backend="mujoco_c_1core", n=n, render=render, image_size=size if render else 0, steps=steps,
-                seconds=dt, env_steps_per_s=n * steps / dt)
+    def flush(self):
+        if not self.path:
+            return
+        os.makedirs(os.path.dirname(self.path), exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(self.path), suffix=".tmp")
+        with os.fdopen(fd, "w") as f:
+            json.dump(self.old + [self.record], f, indent=1)
+        os.replace(tmp, self.path)
 
 
 def main(argv=None):
     a = parse_args(argv)
-    if a.platform == "cpu":
-        os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    import jax
+
+    platform = a.platform or ("gpu" if jax.default_backend() == "gpu" else "cpu")
+    if platform == "cpu":
         from evla_jax.sim import xla_cpu
 
-        xla_cpu.configure()  # before jax starts: see evla_jax/sim/xla_cpu.py
-    import jax
+        xla_cpu.configure()
     import mujoco
 
-    from evla_jax.sim import tasks
-
-    task = tasks.get_task(a.task)
-    rows = []
-    if not a.skip_mjx:
-        for n, render in [(n, True) for n in a.n] + [(n, False) for n in a.no_render_n]:
-            rows.append(bench_mjx(task, n, a.image_size, a.steps, render))
-            print(rows[-1], flush=True)
-    if not a.skip_c:
-        for render in (True, False):
-            for n in a.c_n:
-                rows.append(bench_c(task, n, a.image_size, a.steps, render))
-                print(rows[-1], flush=True)
+    scale = a.budget_scale * (4.0 if (a.quick or platform == "cpu") else 1.0)
+    out = None if a.no_write else (a.out or os.path.join(ROOT, "benchmarks", "results",
+                                                         f"sim_{platform}{'_quick' if a.quick else ''}.json"))
+    rec = Recorder(a, out)
     dev = jax.devices()[0]
-    print(f"\n{'backend':16s} {'N':>6s} {'image':>6s} {'env-steps/s':>12s} {'physics steps/s':>16s}")
+    rec.start(dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+                   command=" ".join([os.path.basename(sys.executable)] + sys.argv),
+                   device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", cpu_count=os.cpu_count(),
+                   host=py_platform.node(), jax=jax.__version__, mujoco=mujoco.__version__,
+                   xla_flags=os.environ.get("XLA_FLAGS", ""), quick=a.quick, budgets={k: v * scale for k, v in BUDGET.items()}))
+    S._PROGRAMS["steps"] = a.steps
+    compiles = S._Compiles()
+    t_all = time.perf_counter()
+    mjx_ok = (platform == "gpu" or a.quick) and not a.skip_mjx
+    for st in a.stages:
+        t0 = time.perf_counter()
+        b = BUDGET[st] * scale
+        try:
+            if st == "render":
+                S.stage_render(a, rec, b)
+            elif st == "compile" and mjx_ok:
+                S.stage_compile(a, rec, b, compiles)
+            elif st == "mjx" and mjx_ok:
+                S.stage_mjx(a, rec, b, compiles)
+            elif st == "cpu":
+                S.stage_cpu(a, rec, b)
+            elif st == "expert":
+                S.stage_expert(a, rec, b, mjx_ok)
+            elif st == "agree" and mjx_ok:
+                S.stage_agree(a, rec, b)
+            elif st == "physics":
+                S.stage_physics(a, rec, b)
+        except Exception as e:  # a failed stage is recorded; the others still run
+            rec.add(dict(stage=st, error=f"{type(e).__name__}: {e}"[:500]))
+        rec.add(dict(stage=st, what="stage_seconds", seconds=time.perf_counter() - t0, budget_s=b))
+    rec.record["total_s"] = time.perf_counter() - t_all
+    rec.flush()
+    _table(rec.rows)
+    if out:
+        print(f"written: {out}")
+
+
+def _table(rows):
+    print(f"\n{'stage':8s} {'what':28s} {'N':>6s} {'img':>5s} {'env-steps/s':>12s} {'compile s':>10s}  note")
     for r in rows:
-        print(f"{r['backend']:16s} {r['n']:6d} {r['image_size']:6d} {r['env_steps_per_s']:12.1f} "
-              f"{25 * r['env_steps_per_s']:16.0f}")
-    record = dict(date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                  command=" ".join([os.path.basename(sys.executable)] + sys.argv),
-                  device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}", cpu_count=os.cpu_count(),
-                  host=py_platform.node(), jax=jax.__version__, mujoco=mujoco.__version__,
-                  xla_flags=os.environ.get("XLA_FLAGS", ""), task=a.task, rows=rows)
-    if not a.no_write:
-        out = a.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"sim_{a.platform}.json")
-        os.makedirs(os.path.dirname(out), exist_ok=True)
-        old = json.load(open(out)) if os.path.exists(out) else []
-        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(out), suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
-            json.dump(old + [record], f, indent=1)
-        os.replace(tmp, out)
-        print(f"appended to {out}")
+        if r.get("what") == "stage_seconds":
+            continue
+        eps = r.get("env_steps_per_s")
+        print(f"{r['stage']:8s} {str(r.get('what', r.get('backend', ''))):28s} {str(r.get('n', '')):>6s} "
+              f"{str(r.get('image_size', '')):>5s} {eps if eps is None else round(eps, 1)!s:>12s} "
+              f"{str(round(r['compile_s'], 1)) if 'compile_s' in r else '':>10s}  "
+              f"{ {k: v for k, v in r.items() if k in ('new_ms_cpu', 'old_ms_cpu', 'min_success', 'skipped', 'error', 'pairs', 'ms_cpu', 'max_eef_diff_m_first8')} or ''}")
 
 
 if __name__ == "__main__":

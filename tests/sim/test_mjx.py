@@ -128,3 +128,38 @@ def test_fast_mjx_scan_follows_mujoco_c():
     np.testing.assert_allclose(mjx_p[:, :, 6:], c_p[:, :, 6:], atol=2e-3)
     moved = np.abs(c_p[-1, :, :3] - c_p[0, :, :3]).max()
     assert moved > 0.01, moved  # the arm really moved (well beyond the tolerance), so the check can fail
+
+
+@pytest.mark.slow  # MJX compiles for minutes on a CPU
+def test_one_mjx_program_for_every_task():
+    """env.make for a second and a third task (other kinds, suites, objects) reuses the first
+    task's executables: no compilation (jax.monitoring counts them), and a mixed batch runs too."""
+    cfg = sim_env.EnvConfig(image_size=16)
+    count = {"n": 0, "on": False}
+
+    def listen(event, duration, **kw):
+        if count["on"] and event == "/jax/core/compile/backend_compile_duration":
+            count["n"] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    keys = jax.random.split(jax.random.key(0), 2)
+
+    def run(task):
+        e = sim_env.make(task, cfg)
+        s, _ = e.reset(keys)
+        es = e.expert_init(keys, s)
+        a, es = e.expert_act(es, s)
+        s, obs, done, ok = e.step(s, a)
+        return s, obs
+
+    run(tasks.get_task("pick_block_left"))
+    count["on"] = True
+    try:
+        run(tasks.get_task("ood_env/open_drawer"))
+        s, obs = run([tasks.get_task("static_distractors/stack_block_on_block2"),
+                      tasks.get_task("dynamic_distractor/pick_rock_right")])
+    finally:
+        count["on"] = False
+    assert count["n"] == 0, f"{count['n']} compilations for new tasks"
+    assert obs["image"].shape == (2, 16, 16, 3)
+    assert s.task.kind.tolist() == [tasks.STACK, tasks.PICK_PLACE]
