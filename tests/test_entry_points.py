@@ -165,9 +165,9 @@ def _fake_finished_run(workdir, steps=4, eval_meta=None):
 
 def test_rerunning_a_finished_run_says_so_and_shows_its_saved_evaluation(tmp_path):
     wd = str(tmp_path / "run")
-    # what configs/sim.py:debug evaluates with (suite real, 1 episode per task, 2 envs, seed 7)
+    # what configs/sim.py:debug evaluates with (suite real, 1 episode per task, 2 envs, the evaluation seed 7 + 200000)
     report = _fake_finished_run(wd, 4, {"suites": ["real"], "cells": ["adahorizon"], "episodes_per_task": 1,
-                                        "num_envs": 2, "seeds": [7]})
+                                        "num_envs": 2, "seeds": [200007]})
     p = run(["train.py", "--config=configs/sim.py:debug", f"--config.workdir={wd}", "--config.train.steps=4"],
             timeout=60)
     assert p.returncode == 0, p.stderr[-3000:]
@@ -180,7 +180,7 @@ def test_rerunning_a_finished_run_says_so_and_shows_its_saved_evaluation(tmp_pat
 def test_a_saved_evaluation_with_other_settings_is_not_reused(tmp_path):
     wd = str(tmp_path / "run")
     _fake_finished_run(wd, 4, {"suites": ["real"], "cells": ["adahorizon"], "episodes_per_task": 50,
-                               "num_envs": 2, "seeds": [7]})
+                               "num_envs": 2, "seeds": [200007]})
     from configs.sim import get_config
     from evla_jax.training.run_status import final_loss_line, saved_evaluation
 

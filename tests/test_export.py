@@ -238,16 +238,18 @@ def test_cli_exports_a_training_checkpoint(tmp_path):
 
 @pytest.mark.parametrize("augment,flag,want", [(True, [], 0.9), (False, [], 1.0), (True, ["--center-crop", "0.8"], 0.8),
                                                (None, [], 1.0)])
-def test_cli_crop_default_follows_the_run(monkeypatch, augment, flag, want):
+def test_cli_crop_default_follows_the_run(monkeypatch, tmp_path, augment, flag, want):
     """CI's slice of the slow test above: `python -m evla_jax.export` crops 0.9 of the area when the
     run trained with crop augmentation (config data.augment), 1.0 when it did not (or never said),
     and --center-crop overrides both. The checkpoint and the export itself are stubbed."""
     config = {"model": {"tokenizer": None}, "data": {} if augment is None else {"augment": augment}}
     meta = {"config": config, "dataset_statistics": _stats(), "directory": "/run/checkpoints", "step": 7}
-    monkeypatch.setattr(E, "restore_checkpoint", lambda *a, **k: ("mcfg", "graphdef", "params", meta))
+    from evla_jax.training import checkpoints
+
+    monkeypatch.setattr(checkpoints, "restore_policy", lambda *a, **k: ("mcfg", "graphdef", "params", meta))
     calls = []
     monkeypatch.setattr(E, "export_policy", lambda *a, **k: calls.append((a, k)) or k.get("out", "out"))
-    assert E.main(["--checkpoint", "/run", "--out", "/tmp/never-written", "--platforms", "cpu"] + flag) == 0
+    assert E.main(["--checkpoint", str(tmp_path), "--out", "/tmp/never-written", "--platforms", "cpu"] + flag) == 0
     ((args, kw),) = calls
     assert kw["center_crop_scale"] == want and kw["source"] == {"checkpoint": "/run/checkpoints", "step": 7}
     assert args[:3] == ("graphdef", "params", "mcfg")

@@ -46,6 +46,7 @@ class Checkpointer:
         self.directory = os.path.abspath(directory)
         if cleanup_partial:
             _remove_stale_json_tmp(self.directory)
+            _remove_partial_steps(self.directory)
         opts = ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep, enable_async_checkpointing=async_save,
             save_interval_steps=save_interval_steps, create=True,
@@ -129,6 +130,18 @@ class Checkpointer:
 def abstract_with_shardings(tree: Any, shardings: Any) -> Any:
     return jax.tree_util.tree_map(
         lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), tree, shardings)
+
+
+def _remove_partial_steps(directory: str) -> None:
+    """Orbax's `<step>.orbax-checkpoint-tmp-<t>` folders: a save that never finished (killed)."""
+    import re
+    import shutil
+
+    if not os.path.isdir(directory):
+        return
+    for name in os.listdir(directory):
+        if re.fullmatch(r"\d+\.orbax-checkpoint-tmp.*", name):
+            shutil.rmtree(os.path.join(directory, name), ignore_errors=True)
 
 
 def _remove_stale_json_tmp(directory: str) -> None:

@@ -194,8 +194,9 @@ def make_validation_hook(config, transform, make_val_iterator, log=print):
         batches = list(it)
     finally:
         it.close()
-    if not batches:
-        raise ValueError("the held-out validation dataset gave no batch")
+    if not batches:  # fewer held-out frames than one batch: train without open-loop validation
+        log("validation: the held-out episodes hold less than one batch; no open-loop validation")
+        return None
     log(f"validation: {sum(len(b['actions']) for b in batches)} held-out frames")
     state = {}
 
@@ -374,8 +375,9 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
             from evla_jax.data.memory import make_memory_dataset
 
             make_val = lambda: make_memory_dataset([(val_ds, 1.0)], **val_kw)  # noqa: E731
-    if make_val is not None:
-        hooks.append(make_validation_hook(config, transform, make_val, log))
+    hook = make_validation_hook(config, transform, make_val, log) if make_val is not None else None
+    if hook is not None:
+        hooks.append(hook)
     if int(config.train.get("eval_every", 0)) > 0 and config.get("collect"):
         hooks.append(make_closed_loop_hook(config, transform, tokenizer))
     result = trainer.run(config, source=source, statistics=stats_json, log=log,

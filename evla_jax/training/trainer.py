@@ -153,13 +153,16 @@ class FakeSource:
         return {"kind": "fake", "seed": self.seed, "position": self.position}
 
 
+METRICS_FILE = "metrics.jsonl"  # one JSON row per logged step and per hook call, in workdir
+
+
 class MetricsLog:
     """Rows of metrics, appended to <workdir>/metrics.jsonl (kept across resumes) and, where
     TensorFlow imports, to TensorBoard event files in <workdir>/tensorboard."""
 
     def __init__(self, workdir: str, start: int = 0):
         os.makedirs(workdir, exist_ok=True)
-        self.path = os.path.join(workdir, "metrics.jsonl")
+        self.path = os.path.join(workdir, METRICS_FILE)
         self._tb = None
         self._tb_dir = os.path.join(workdir, "tensorboard")
         self.enabled = jax.process_index() == 0  # one writer of a shared workdir

@@ -99,12 +99,21 @@ def test_a_killed_dataset_write_is_never_taken_for_complete(tmp_path, mode, over
              data=_C(data_dir=data_dir, datasets=[(NAME, 1.0)]), seed=0)
     import evla_jax.sim.collect as collect_mod
 
-    real_main = collect_mod.main
-    collect_mod.main = lambda argv: calls.append(argv)
+    class _Collected(Exception):
+        pass
+
+    def fake_collect(*args, **kw):  # the collection pass ensure_sim_dataset would run
+        calls.append(args)
+        raise _Collected
+
+    real_collect = collect_mod.collect
+    collect_mod.collect = fake_collect
     try:
         ensure_sim_dataset(cfg, log=lambda s: None)
+    except _Collected:
+        pass
     finally:
-        collect_mod.main = real_main
+        collect_mod.collect = real_collect
     assert len(calls) == 1  # train.py would collect it again, not train on the half
     assert child(WRITE, "none", data_dir, int(overwrite)) == 0  # the rerun
     assert dataset_state(data_dir) == 3 and leftovers(data_dir) == []  # complete, and started clean

@@ -354,10 +354,13 @@ def test_train_from_config_seeds_augmentation_and_disjoint_layouts(recorder, mon
     c.data.augment = True
     streams, got = _wire(c, monkeypatch)
     assert got["source"].transform.augment is not None, "config.data.augment=True trains without augmentation"
-    assert got["collect_seeds"] == [c.seed, pipeline.val_seed(c)]
+    # one collection pass on the training seed: the held-out episodes are its last ones per task
+    # (collect.HoldoutSink), so they are other episodes than the trained-on ones
+    assert got["collect_seeds"] == [c.seed]
+    assert [name for _, name, _ in got["hooks"]] == ["val", "closed_loop"]
     assert got["eval_seed"] == pipeline.eval_seed(c)
     assert len({c.seed, pipeline.val_seed(c), pipeline.eval_seed(c)}) == 3
-    assert set(streams) == {"train", "val_collect", "val_closed_loop", "eval"}
+    assert set(streams) == {"train", "val_closed_loop", "eval"}
     _assert_disjoint({k: _layouts(v) for k, v in streams.items()})
 
     c2 = _sim_config("debug", tmp_path / "off")

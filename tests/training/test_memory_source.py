@@ -60,7 +60,7 @@ def test_train_from_config_memory_source_in_process(tmp_path):
 
     c, ds, actions = config_and_episodes(tmp_path / "run")
     out = train_from_config(c, log=lambda s: None, memory={ds.name: ds}, progress=False)
-    hist = out["train"]["history"]
+    hist = [h for h in out["train"]["history"] if h.get("kind", "train") == "train"]  # not the hooks'
     assert [h["step"] for h in hist] == [1, 2] and all(np.isfinite(h["loss"]) and h["loss"] > 0 for h in hist)
     with open(tmp_path / "run" / "dataset_statistics.json") as f:
         saved = json.load(f)[ds.name]

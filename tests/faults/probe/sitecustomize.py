@@ -109,10 +109,18 @@ if _PATH:
             self._f.flush()
             try:
                 import json
-                mark("step-end", json.loads(text)["step"])
+                row = json.loads(text)
+                if row.get("kind", "train") == "train":  # not the training hooks' rows
+                    mark("step-end", row["step"])
             except Exception:
                 pass
             return n
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self._f.close()
 
         def __getattr__(self, name):
             return getattr(self._f, name)
