@@ -63,6 +63,16 @@ def apply_overrides(config, overrides: dict) -> None:
             node[parts[-1]] = value
 
 
+def per_task_counts(records) -> dict:
+    """{task: [successes, episodes]} of an evaluation's episode records."""
+    out: dict = {}
+    for rec in records:
+        d = out.setdefault(rec["task"], [0, 0])
+        d[0] += int(rec["success"])
+        d[1] += 1
+    return out
+
+
 def write_json(path: str, obj) -> None:
     tmp = path + ".tmp"
     with open(tmp, "w") as f:
@@ -165,25 +175,15 @@ def main(argv=None):
             row["closed_loop"] = {"success": r["success_rate"], "ci95": r["ci95"],
                                   "episodes": sum(x["episodes"] for x in r["per_cell"].values()),
                                   "seconds": round(time.monotonic() - t1, 1)}
-            per_task = {}
-            for rec in r["records"]:
-                d = per_task.setdefault(rec["task"], [0, 0])
-                d[0] += int(rec["success"])
-                d[1] += 1
-            row["per_task"] = per_task
+            row["per_task"] = per_task_counts(r["records"])
             if a.final_eval_episodes > 0:
                 t2 = time.monotonic()
                 r = evaluate(policy, c.eval.suite, c.eval.ensembler, a.final_eval_episodes, a.eval_num_envs,
                              pipeline.eval_seed(c), os.path.join(c.workdir, "eval"), videos=1, progress=False,
                              tasks=[t.name for t in tasks])
-                per_task = {}
-                for rec in r["records"]:
-                    d = per_task.setdefault(rec["task"], [0, 0])
-                    d[0] += int(rec["success"])
-                    d[1] += 1
                 row["final_eval"] = {"seed": pipeline.eval_seed(c), "success": r["success_rate"], "ci95": r["ci95"],
                                      "episodes": sum(x["episodes"] for x in r["per_cell"].values()),
-                                     "per_task": per_task, "seconds": round(time.monotonic() - t2, 1)}
+                                     "per_task": per_task_counts(r["records"]), "seconds": round(time.monotonic() - t2, 1)}
             if a.copy_curves and out.get("learning_curve"):
                 import shutil
 

@@ -47,14 +47,16 @@ def _get(config, names, what):
     )
 
 
-@functools.partial(jax.jit, static_argnames=("size", "cfg", "vocab", "use_wrist", "use_proprio"))
-def _train_device(images, wrist, actions, proprio, ds_idx, rng, st, *, size, cfg, vocab, use_wrist,
+@functools.partial(jax.jit, static_argnames=("size", "cfg", "scale", "vocab", "use_wrist", "use_proprio"))
+def _device_batch(images, wrist, actions, proprio, ds_idx, rng, st, *, size, cfg, scale, vocab, use_wrist,
                   use_proprio):
+    """Loader arrays -> model inputs and targets. Images: augmented with `cfg` (training), else the
+    eval centre crop of `scale` (what a restored policy sees; 1.0 = none)."""
     k_img, k_wrist = jax.random.split(rng)
 
     def image_path(x, key):
         x = aug.resize_like_loader(x, size)
-        return aug.augment(x, key, cfg) if cfg is not None else aug.to_float(x)
+        return aug.augment(x, key, cfg) if cfg is not None else aug.center_crop(x, scale)
 
     out = {"image": image_path(images, k_img)}
     out["wrist_image"] = image_path(wrist, k_wrist) if use_wrist else None
@@ -69,18 +71,6 @@ def _train_device(images, wrist, actions, proprio, ds_idx, rng, st, *, size, cfg
 @functools.partial(jax.jit, static_argnames=("size", "scale"))
 def _inference_images(images, *, size, scale):
     return aug.center_crop(aug.resize_like_loader(images, size), scale)
-
-
-@functools.partial(jax.jit, static_argnames=("size", "scale", "vocab", "use_wrist", "use_proprio"))
-def _eval_device(images, wrist, actions, proprio, ds_idx, st, *, size, scale, vocab, use_wrist, use_proprio):
-    out = {"image": aug.center_crop(aug.resize_like_loader(images, size), scale)}
-    out["wrist_image"] = aug.center_crop(aug.resize_like_loader(wrist, size), scale) if use_wrist else None
-    q01, q99, mask = st["a_q01"][ds_idx][:, None], st["a_q99"][ds_idx][:, None], st["a_mask"][ds_idx][:, None]
-    a = normalize(actions, q01, q99, mask)
-    out["actions"], out["action_ids"] = a, bins.encode(a, vocab)
-    out["proprio"] = (normalize(proprio, st["p_q01"][ds_idx], st["p_q99"][ds_idx], st["p_mask"][ds_idx])
-                      if use_proprio else None)
-    return out
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -176,6 +166,14 @@ class PolicyTransform:
     def train_batch(self, batch: dict, rng) -> Tuple[Observation, dict]:
         """Loader batch -> (Observation, targets: actions "B K D" normalized float32, action_ids
         "B K D" int32, pad_mask "B K" bool). Augments on the default device."""
+        return self._batch(batch, rng, self.augment)
+
+    def eval_batch(self, batch: dict) -> Tuple[Observation, dict]:
+        """A loader batch as a restored policy sees it: the inference image path (resize + the eval
+        centre crop, no augmentation) with train_batch's targets. Held-out validation uses it."""
+        return self._batch(batch, jax.random.PRNGKey(0), None)
+
+    def _batch(self, batch: dict, rng, augment) -> Tuple[Observation, dict]:
         actions = batch["actions"]
         b, k, d = actions.shape
         if (k, d) != (self.chunk, self.action_dim):
@@ -185,28 +183,10 @@ class PolicyTransform:
             raise ValueError(f"dataset_index {ds_idx.max()} has no statistics (have {len(self.statistics)})")
         if self.use_wrist and "wrist_image" not in batch:
             raise KeyError("use_wrist=True but the batch has no wrist_image: make_dataset(..., wrist=True)")
-        out = _train_device(
+        out = _device_batch(
             batch["image"], batch.get("wrist_image") if self.use_wrist else None, actions,
             batch["proprio"] if self.use_proprio else None, jnp.asarray(ds_idx), rng, self._st,
-            size=self.image_size, cfg=self.augment, vocab=self.vocab_size,
-            use_wrist=self.use_wrist, use_proprio=self.use_proprio)
-        tokens, mask, start = self.tokenize(batch["instruction"])
-        obs = Observation(image=out["image"], tokens=tokens, token_mask=mask, action_start=start,
-                          wrist_image=out["wrist_image"], proprio=out["proprio"])
-        targets = {"actions": out["actions"], "action_ids": out["action_ids"],
-                   "pad_mask": jnp.asarray(batch["pad_mask"], dtype=bool)}
-        return obs, targets
-
-    def eval_batch(self, batch: dict) -> Tuple[Observation, dict]:
-        """A loader batch as a restored policy sees it: the inference image path (resize + the eval
-        centre crop, no augmentation) with train_batch's targets. Held-out validation uses it."""
-        actions = batch["actions"]
-        b = actions.shape[0]
-        ds_idx = np.asarray(batch.get("dataset_index", np.zeros((b,), np.int32)))
-        out = _eval_device(
-            batch["image"], batch.get("wrist_image") if self.use_wrist else None, actions,
-            batch["proprio"] if self.use_proprio else None, jnp.asarray(ds_idx), self._st,
-            size=self.image_size, scale=self.eval_crop_scale, vocab=self.vocab_size,
+            size=self.image_size, cfg=augment, scale=self.eval_crop_scale, vocab=self.vocab_size,
             use_wrist=self.use_wrist, use_proprio=self.use_proprio)
         tokens, mask, start = self.tokenize(batch["instruction"])
         obs = Observation(image=out["image"], tokens=tokens, token_mask=mask, action_start=start,

@@ -186,9 +186,10 @@ def _collect_tasks(config):
 def make_validation_hook(config, transform, make_val_iterator, log=print):
     """(every, "val", fn): open-loop errors on every frame of the held-out episodes
     (training.validation), read once through the loader (`make_val_iterator()`: one epoch, in order)."""
+    from evla_jax.training.checkpoints import model_config_from
     from evla_jax.training.validation import OpenLoopValidator
 
-    mcfg = __import__("evla_jax.training.trainer", fromlist=["x"]).model_config_from(config)
+    mcfg = model_config_from(config)
     it = make_val_iterator()
     try:
         batches = list(it)
