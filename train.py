@@ -67,6 +67,7 @@ def main(argv):
     config = _CONFIG.value
     if jax_process_count_is_one() and already_complete(config):
         return 0
+    cli.host_devices(config.train.get("host_devices", 0))
     import jax
 
     if _DISTRIBUTED.value:

@@ -11,9 +11,9 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 mkdir -p "$OUT/cpu" "$OUT/gpu"
 A_VARIANTS=${A_VARIANTS:-"default: ; \
 lr2e3: optim.lr=2e-3 optim.warmup_steps=100 ; \
-steps4k: train.steps=4000 optim.total_steps=4000 ; \
-aug: data.augment=True ; \
-no_proprio: model.overrides.use_proprio=False"}
+steps8k: train.steps=8000 optim.total_steps=8000 ; \
+bs32: train.batch_size=32 ; \
+aug: data.augment=True"}
 B_VARIANTS=${B_VARIANTS:-"small: model.overrides.use_proprio=True train.steps=4000 optim.total_steps=4000 train.time_budget_s=170 train.eval_every=1000 train.eval_episodes=2"}
 timeout 470 python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 46 \
   --val_episodes 3 --eval_episodes 4 --eval_num_envs 48 --num_envs 48 --total_s 455 \

@@ -56,6 +56,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.val_every = 0  # optimizer steps between held-out open-loop checks (0: steps // 10)
     c.train.mesh_data = -1
     c.train.mesh_fsdp = 1
+    c.train.host_devices = 0  # > 1: split a CPU-only host into that many XLA devices (train.py)
     c.train.fsdp_min_size = 2**18  # parameters smaller than this stay replicated
     c.train.profile = False
     c.train.time_budget_s = 0.0  # > 0: save and stop after this many seconds of training

@@ -63,6 +63,16 @@ def get_config(variant: str = "cpu"):
         c.model.overrides.llm_heads = 4
         c.model.overrides.llm_kv_heads = 4
         c.model.overrides.llm_mlp_dim = 344
+        # the decoder's sequence is most of a CPU step's time: the bare prompt (the instruction
+        # alone, byte tokens) and room for the longest instruction of every suite (56 bytes):
+        # 1 + 57 + 56 + 1 = 115 tokens (OpenVLA's template would add 46), and the attention as
+        # explicit matmuls (layers.attention "matmul"), twice as fast on a CPU as the XLA path
+        c.model.overrides.prompt = "bare"
+        c.model.overrides.max_tokens = 116
+        c.model.overrides.attention_impl = "matmul"
+        # XLA:CPU runs this model's ops on one thread: two CPU devices, half the batch each,
+        # keep both cores busy (about 1.3x the steps per second here)
+        c.train.host_devices = 2
         c.collect.tasks = CPU_TASKS
         c.collect.episodes = 46
         c.collect.val_episodes = 2  # 46 + 2 = 3 batches of 16
@@ -70,13 +80,16 @@ def get_config(variant: str = "cpu"):
         c.data.datasets = [("evla_sim_real6_56px", 1.0)]
         c.data.augment = False
         c.optim.lr = 1e-3
-        c.optim.total_steps = 2000
-        c.train.steps = 2000
-        c.train.save_every = 500
-        c.train.eval_every = 500
+        c.optim.total_steps = 4000
+        c.train.steps = 4000
+        c.train.save_every = 1000
+        c.train.eval_every = 1000
         c.eval.episodes_per_task = 8
     elif variant == "gpu":
-        # the `small` model (42M) at 112 px on the whole in-distribution suite, with augmentation
+        # the `small` model (42M) at 112 px on the whole in-distribution suite, with augmentation;
+        # the bare prompt as on the CPU (a shorter sequence: 116 text tokens + 64 patches + proprio)
+        c.model.overrides.prompt = "bare"
+        c.model.overrides.max_tokens = 116
         c.collect.episodes = 150
         c.collect.val_episodes = 3
         c.collect.num_envs = 51  # 150 + 3 = 3 batches of 51

@@ -11,6 +11,8 @@ deploy/run_arm.py, `python -m evla_jax.sim.collect` and `python -m evla_jax.expo
                         outside this project's code (bugs, library failures) keep their traceback.
   run_absl(main, prog)  the same around absl's app.run (INFO logs off once the flags are parsed)
   check_config_flag()   a missing --config file, said before the slow imports
+  host_devices(n)       split the host CPU into n XLA devices (before JAX starts its backends),
+                        so a data-parallel mesh keeps every core busy on a CPU-only machine
 
 Nothing here imports jax or knows about training, evaluation or robots.
 """
@@ -163,6 +165,32 @@ def run_absl(main: Callable[[list], int | None], prog: str | None = None) -> NoR
         return main(argv)
 
     run(lambda: app.run(wrapped), prog)
+
+
+_HOST_DEVICES_FLAG = "--xla_force_host_platform_device_count"
+
+
+def host_devices(n: int) -> bool:
+    """Ask XLA for `n` CPU devices (train.host_devices): XLA:CPU runs most of a small model's
+    ops on one thread, so a CPU-only run with n = cores runs n batch shards side by side.
+    Only the CPU platform is affected (a GPU or TPU stays the default backend). Must run before
+    JAX creates its backends; an explicit XLA_FLAGS setting wins. Returns whether it was set."""
+    n = int(n)
+    if n < 0:
+        raise ValueError(f"train.host_devices={n}: use 0 (XLA's default: one CPU device) or a count >= 1")
+    flags = os.environ.get("XLA_FLAGS", "")
+    if n <= 1 or _HOST_DEVICES_FLAG in flags:
+        return False
+    if "jax" in sys.modules:  # imported already (tests, notebooks): set only if no backend started
+        try:
+            from jax._src import xla_bridge
+
+            if xla_bridge.backends_are_initialized():
+                return False  # too late for this process: one CPU device stays
+        except (ImportError, AttributeError):
+            pass
+    os.environ["XLA_FLAGS"] = f"{flags} {_HOST_DEVICES_FLAG}={n}".strip()
+    return True
 
 
 def check_config_flag(argv=None, default: str | None = None, flag: str = "config") -> None:

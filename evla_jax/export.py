@@ -296,6 +296,7 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
             "versions": _versions(),
             "platforms": list(platforms),
             "model": {"name": cfg.name, "image_size": cfg.image_size, "max_tokens": cfg.max_tokens,
+                      "prompt": cfg.prompt,
                       "chunk_len": cfg.chunk_len, "action_dim": cfg.action_dim,
                       "vocab_size": cfg.vocab_size, "use_proprio": cfg.use_proprio,
                       "proprio_dim": cfg.proprio_dim, "use_wrist": cfg.use_wrist,

@@ -112,6 +112,7 @@ class ExportedPolicy:
         m, p = manifest["model"], manifest["policy"]
         self.chunk_len, self.action_dim = int(m["chunk_len"]), int(m["action_dim"])
         self.max_tokens = int(m["max_tokens"])
+        self.prompt = str(m.get("prompt", "openvla"))  # artifacts made before the field: OpenVLA's
         self.use_proprio, self.proprio_dim = bool(m["use_proprio"]), int(m["proprio_dim"])
         self.use_wrist = bool(m["use_wrist"])
         self.input_size = int(p["input_image_size"])
@@ -170,7 +171,8 @@ class ExportedPolicy:
     # ------------------------------------------------------------------ batched calls
     def tokenize(self, instructions: Sequence[str]):
         n = self.chunk_len * self.action_dim
-        return tok_lib.build_tokens(self.tokenizer, list(instructions), n, self.max_tokens)
+        return tok_lib.build_tokens(self.tokenizer, list(instructions), n, self.max_tokens,
+                                    prompt=self.prompt)
 
     def init_state(self, batch: int) -> list:
         return self._init(np.ones((batch,), bool))

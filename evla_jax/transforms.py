@@ -89,6 +89,7 @@ class PolicyTransform:
     augment: Optional[aug.AugmentConfig] = aug.AugmentConfig()
     use_wrist: bool = False
     use_proprio: bool = True
+    prompt: str = "openvla"  # the prompt layout (actions/tokenizer.py PROMPTS), the model config's
 
     def __post_init__(self):
         st = self.statistics
@@ -124,6 +125,10 @@ class PolicyTransform:
                 kw[name] = bool(_get(config, keys, name))
             except AttributeError:
                 pass
+        try:
+            kw["prompt"] = str(_get(config, ("prompt",), "prompt"))
+        except AttributeError:
+            pass
         kw.update(overrides)
         return cls(statistics=statistics, tokenizer=tokenizer, **kw)
 
@@ -155,7 +160,7 @@ class PolicyTransform:
 
     def tokenize(self, instructions: Sequence[str]):
         tokens, mask, start = build_tokens(
-            self.tokenizer, list(instructions), self.chunk * self.action_dim, self.max_len)
+            self.tokenizer, list(instructions), self.chunk * self.action_dim, self.max_len, prompt=self.prompt)
         return jnp.asarray(tokens), jnp.asarray(mask), jnp.asarray(start)
 
     def save_statistics(self, path: str) -> str:

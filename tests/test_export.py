@@ -42,7 +42,7 @@ def model():
 
     from evla_jax.models.config import get_model_config
 
-    cfg = get_model_config("debug", use_proprio=True)
+    cfg = get_model_config("debug", use_proprio=True, prompt="bare")  # a non-default prompt travels
     graphdef, abstract = nnx.split(nnx.eval_shape(lambda: cfg.create(jax.random.key(0))))
     rng = np.random.default_rng(0)
 
@@ -154,6 +154,7 @@ def test_manifest_describes_a_portable_artifact(exported, model):
     assert m["outputs"]["actions"]["shape"] == ["b", 8, 7]
     assert m["policy"]["action_mode"] == "delta" and m["policy"]["dataset"] == DATASET  # from its DatasetSpec
     assert m["policy"]["ensembler"] == "adahorizon" and m["tokenizer"]["kind"] == "byte"
+    assert m["model"]["prompt"] == "bare"  # the runtime tokenizes as the policy was trained
     assert set(m["files"]) == {"policy_step.jaxexport", "policy_init.jaxexport", "params.safetensors",
                                "dataset_statistics.json"}
     cfg, _, state = model

@@ -3,6 +3,8 @@
   [BOS] "In: What action should the robot take to {instruction lowercased}?\nOut:" [29871?]
         <K*D action slots> [</s>] <right padding>
 
+(prompt "openvla"; "bare" puts the lowercased instruction and a newline in place of the template).
+
 Two tokenizers share one interface (`bos_id`, `eos_id`, `pad_id`, `encode(text) -> list[int]`
 without BOS/EOS, `space_marker_id`):
 - `LlamaTokenizer`: the real Llama-2 SentencePiece model from a checkpoint's tokenizer.model.
@@ -23,6 +25,11 @@ from typing import Protocol, Sequence
 import numpy as np
 
 PROMPT_TEMPLATE = "In: What action should the robot take to {instruction}?\nOut:"
+# Named prompt layouts (a model config's `prompt`): "openvla" is OpenVLA's, which the 7B weights
+# were trained on; "bare" is the instruction alone, for models trained from scratch with the byte
+# tokenizer, where the 46 constant bytes of OpenVLA's template are 46 decoder tokens of no
+# information (a third of the CPU default's sequence).
+PROMPTS = {"openvla": PROMPT_TEMPLATE, "bare": "{instruction}\n"}
 LLAMA_SPACE_MARKER_ID = 29871
 
 
@@ -90,13 +97,19 @@ def get_tokenizer(path: str | None) -> Tokenizer:
     return LlamaTokenizer(path)
 
 
-def prompt_text(instruction: str) -> str:
-    return PROMPT_TEMPLATE.format(instruction=instruction.strip().lower())
+def prompt_template(prompt: str) -> str:
+    if prompt not in PROMPTS:
+        raise ValueError(f"unknown prompt layout {prompt!r}; use one of {sorted(PROMPTS)}")
+    return PROMPTS[prompt]
 
 
-def prompt_ids(tokenizer: Tokenizer, instruction: str) -> list[int]:
+def prompt_text(instruction: str, prompt: str = "openvla") -> str:
+    return prompt_template(prompt).format(instruction=instruction.strip().lower())
+
+
+def prompt_ids(tokenizer: Tokenizer, instruction: str, prompt: str = "openvla") -> list[int]:
     """[BOS] + prompt (+ the space marker, as OpenVLA appends it when the tokenizer did not emit it)."""
-    ids = [tokenizer.bos_id] + tokenizer.encode(prompt_text(instruction))
+    ids = [tokenizer.bos_id] + tokenizer.encode(prompt_text(instruction, prompt))
     if tokenizer.space_marker_id is not None and ids[-1] != tokenizer.space_marker_id:
         ids.append(tokenizer.space_marker_id)
     return ids
@@ -108,8 +121,9 @@ def build_tokens(
     num_action_tokens: int,
     max_len: int,
     action_ids: np.ndarray | None = None,
+    prompt: str = "openvla",
 ):
-    """Token layout of a batch.
+    """Token layout of a batch (`prompt`: a name of PROMPTS, the model config's `prompt`).
 
     Returns (tokens "B L" int32, token_mask "B L" bool, action_start "B" int32) with L = max_len.
     The action slots hold `action_ids` ("B num_action_tokens", e.g. the training targets, only for
@@ -117,6 +131,7 @@ def build_tokens(
     """
     if isinstance(instructions, str):
         raise TypeError("instructions must be a list of strings (one per example), not a string")
+    prompt_template(prompt)
     b = len(instructions)
     tokens = np.full((b, max_len), tokenizer.pad_id, dtype=np.int32)
     mask = np.zeros((b, max_len), dtype=bool)
@@ -124,7 +139,7 @@ def build_tokens(
     for i, text in enumerate(instructions):
         if isinstance(text, bytes):
             text = text.decode("utf-8")
-        ids = prompt_ids(tokenizer, text)
+        ids = prompt_ids(tokenizer, text, prompt)
         n = len(ids) + num_action_tokens + 1
         if n > max_len:
             raise ValueError(

@@ -236,7 +236,8 @@ class VLAPolicy(_HostCall):
         from evla_jax.actions.tokenizer import build_tokens
 
         c = self.model_config
-        tokens, mask, start = build_tokens(self.tokenizer, list(instructions), c.num_action_tokens, c.max_tokens)
+        tokens, mask, start = build_tokens(self.tokenizer, list(instructions), c.num_action_tokens, c.max_tokens,
+                                          prompt=c.prompt)
         self._tokens = (jnp.asarray(tokens), jnp.asarray(mask), jnp.asarray(start))
 
     def batch_params(self, task, keys, backend):

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evla_jax.actions import bins
+from evla_jax.actions.tokenizer import PROMPTS
 from evla_jax.types import Observation
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -118,6 +119,7 @@ class ModelConfig:
     eos_id: int = 2
     pad_id: int = 0
     max_tokens: int = 128  # L: [BOS] + prompt + K*D slots + [</s>] + right padding
+    prompt: str = "openvla"  # the prompt layout (actions/tokenizer.py PROMPTS): "openvla" | "bare"
     # action chunk and heads
     chunk_len: int = 8  # K
     action_dim: int = 7  # D
@@ -130,7 +132,7 @@ class ModelConfig:
     # numerics / compilation
     dtype: str = "float32"  # activations / matmul inputs
     param_dtype: str = "float32"  # frozen weights (LoRA and fully-trained heads stay float32)
-    attention_impl: str | None = None  # None | "xla" | "cudnn"
+    attention_impl: str | None = None  # None | "xla" | "cudnn" | "matmul" (layers.attention)
     scan_layers: bool = True
     remat: bool = False
     # inference layouts (models/inference.py `prepare_inference` converts a trained state to them)
@@ -160,8 +162,10 @@ class ModelConfig:
             bad("the Llama head dim must be even for RoPE")
         if self.max_tokens < self.num_action_tokens + 3:
             bad(f"max_tokens={self.max_tokens} cannot hold BOS + prompt + {self.num_action_tokens} slots + EOS")
-        if self.attention_impl not in (None, "xla", "cudnn"):
-            bad(f"attention_impl={self.attention_impl!r}; use None, 'xla' or 'cudnn'")
+        if self.attention_impl not in (None, "xla", "cudnn", "matmul"):
+            bad(f"attention_impl={self.attention_impl!r}; use None, 'xla', 'cudnn' or 'matmul'")
+        if self.prompt not in PROMPTS:
+            bad(f"prompt={self.prompt!r}; use one of {sorted(PROMPTS)}")
         if self.lora_rank < 0:
             bad(f"lora_rank={self.lora_rank} must be >= 0")
         if self.weight_quant not in (None, "fp8", "int8"):

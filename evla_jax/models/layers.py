@@ -158,10 +158,32 @@ def attention(q, k, v, *, implementation=None, kv_lengths=None):
     q "B T N H", k/v "B S K H" (K divides N: GQA), kv_lengths "B" int32 (keys at index >=
     kv_lengths[b] are masked: right padding) or None. Logits and softmax are float32 in the
     XLA path (jax promotes them); `implementation="cudnn"` selects the fused GPU kernel
-    (bf16/fp16 only).
+    (bf16/fp16 only); "matmul" the same math as two explicit batched matmuls (faster on CPUs).
     """
     if kv_lengths is not None:
         kv_lengths = kv_lengths.astype(jnp.int32)
+    if implementation == "matmul":
+        return _matmul_attention(q, k, v, kv_lengths)
     return jax.nn.dot_product_attention(
         q, k, v, key_value_seq_lengths=kv_lengths, implementation=implementation
     )
+
+
+def _matmul_attention(q, k, v, kv_lengths):
+    """The same function as the XLA path, written as two batched matmuls over "B K G T H" with the
+    heads moved ahead of the tokens, an additive mask and a float32 softmax. On a CPU it runs the
+    attention of the CPU default's decoder about twice as fast as `jax.nn.dot_product_attention`
+    (whose "B T N H" contractions XLA:CPU lowers to slow batched dots); on GPUs use None or cudnn."""
+    b, t, n, h = q.shape
+    s_len, kh = k.shape[1], k.shape[2]
+    g = n // kh
+    qg = q.reshape(b, t, kh, g, h).transpose(0, 2, 3, 1, 4)  # "B K G T H"
+    kt = k.transpose(0, 2, 3, 1)[:, :, None]  # "B K 1 H S"
+    vt = v.transpose(0, 2, 1, 3)[:, :, None]  # "B K 1 S H"
+    logits = jnp.matmul(qg, kt, preferred_element_type=jnp.float32) * (1.0 / float(h) ** 0.5)
+    if kv_lengths is not None:
+        keep = jnp.arange(s_len)[None, :] < kv_lengths[:, None]  # "B S"
+        logits = logits + jnp.where(keep, 0.0, -1e30).astype(jnp.float32)[:, None, None, None, :]
+    p = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    out = jnp.matmul(p, vt)  # "B K G T H"
+    return out.transpose(0, 3, 1, 2, 4).reshape(b, t, n, h)

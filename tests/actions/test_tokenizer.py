@@ -48,3 +48,21 @@ def test_sentencepiece_tokenizer_appends_space_marker(tmp_path):
     assert t.decode(ids[1:]).startswith("In: What action should the robot take to pick up the block?")
     with pytest.raises(FileNotFoundError, match="tokenizer.model"):
         tok.get_tokenizer(str(tmp_path / "missing"))
+
+
+def test_bare_prompt_layout_and_its_errors():
+    """prompt="bare": [BOS] + the lowercased instruction + newline, then the slots and </s>."""
+    t = tok.ByteTokenizer()
+    tokens, mask, start = tok.build_tokens(t, ["Open the DRAWER "], 56, max_len=80, prompt="bare")
+    expect = [1] + [3 + b for b in b"open the drawer\n"]
+    assert start[0] == len(expect) == 17
+    np.testing.assert_array_equal(tokens[0, :17], expect)
+    assert tokens[0, 17 + 56] == 2 and mask[0].sum() == 17 + 57
+    with pytest.raises(ValueError, match="unknown prompt layout 'short'"):
+        tok.build_tokens(t, ["x"], 56, max_len=80, prompt="short")
+    from evla_jax.models.config import get_model_config
+
+    with pytest.raises(ValueError, match="prompt='short'"):
+        get_model_config("debug", prompt="short")
+    # the OpenVLA layout stays the default everywhere (the 7B weights were trained on it)
+    assert get_model_config("7b").prompt == "openvla" and get_model_config("small").prompt == "openvla"

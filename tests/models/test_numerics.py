@@ -5,6 +5,7 @@ attention against an explicit softmax with GQA head grouping and key padding; th
 against timm's qkv layout; norms, GELU, projector and the L1 head against their formulas.
 """
 
+import dataclasses
 import math
 
 import jax
@@ -62,8 +63,11 @@ def test_rope_matches_complex_rotation():
     assert abs(dots[0] - dots[1]) < 1e-4
 
 
-def test_llama_attention_matches_numpy(cfg):
-    """One attention layer: projections, RoPE, GQA (4 query heads on 2 kv heads), key padding."""
+@pytest.mark.parametrize("impl", [None, "matmul"])
+def test_llama_attention_matches_numpy(cfg, impl):
+    """One attention layer: projections, RoPE, GQA (4 query heads on 2 kv heads), key padding;
+    through jax.nn.dot_product_attention (None) and the explicit matmuls (the CPU default's)."""
+    cfg = dataclasses.replace(cfg, attention_impl=impl)
     init = ParamInit(1)
 
     def lin(i, o):
