@@ -51,7 +51,9 @@ def parse_args(argv=None):
     p.add_argument("--ensembler", default="adahorizon")
     p.add_argument("--fade_steps", type=int, default=2)
     p.add_argument("--max_age_ticks", type=int, default=16)
-    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--seed", type=int, default=None,
+                   help="episode seed (default: the run's evaluation seed, config.seed + 200000, disjoint "
+                        "from its training and validation episodes; 200007 without --checkpoint)")
     p.add_argument("--max_steps", type=int, default=0, help="cap every episode (0: the task's own)")
     p.add_argument("--backend", choices=["auto", "cpu", "mjx"], default="auto")
     p.add_argument("--plot", default=os.path.join(ROOT, "docs", "async_latency.png"))
@@ -97,6 +99,10 @@ def run(a, policy):
     from evla_jax.evaluation import control, rollout
     from evla_jax.sim import tasks as sim_tasks
 
+    if a.seed is None:
+        cfg = getattr(policy, "run_config", None) or {}
+        ev = cfg.get("eval") or {}
+        a.seed = int(ev["seed"]) if ev.get("seed") is not None else int(cfg.get("seed", 7)) + 200_000
     sim_suite = rollout.resolve_suite(a.suite)
     names = [t.name for t in sim_tasks.suite(sim_suite)]
     tasks = [t for t in sim_tasks.suite(sim_suite) if not a.tasks or t.name in a.tasks]

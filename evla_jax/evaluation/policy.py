@@ -219,6 +219,7 @@ class VLAPolicy(_HostCall):
     action_mode: str = "delta"
     render_size: int | None = None
     name: str = "vla"
+    run_config: Any = None  # load_policy: the training run's config (its seeds, tasks), as saved
 
     def __post_init__(self):
         c = self.model_config
@@ -315,4 +316,5 @@ def load_policy(checkpoint_dir: str, step: int | None = None, dataset: str | Non
     return VLAPolicy(model_config=mcfg, graphdef=graphdef, weights=(params,),
                      statistics=table[dataset], tokenizer=get_tokenizer(tok_path),
                      crop_scale=AugmentConfig().crop_scale if augment else 1.0, action_mode=mode,
-                     render_size=render_size, name=os.path.basename(os.path.normpath(checkpoint_dir)))
+                     render_size=render_size, name=os.path.basename(os.path.normpath(checkpoint_dir)),
+                     run_config=config)

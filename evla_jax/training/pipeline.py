@@ -230,8 +230,10 @@ def make_closed_loop_hook(config, transform, tokenizer):
     ev = config.eval
 
     def fn(built, train_state):
-        policy = VLAPolicy(model_config=mcfg, graphdef=built.graphdef,
-                           weights=(train_state.trainable, train_state.frozen),
+        # the evaluator runs on one device: weights replicated or sharded over a training mesh
+        # (several GPUs, or train.host_devices CPU devices) are gathered onto the first one
+        weights = jax.device_put((train_state.trainable, train_state.frozen), jax.local_devices()[0])
+        policy = VLAPolicy(model_config=mcfg, graphdef=built.graphdef, weights=weights,
                            statistics=transform.statistics[0], tokenizer=tokenizer, crop_scale=crop,
                            action_mode=mode, name="train")
         r = evaluate(policy, ev.suite, ev.ensembler, int(config.train.get("eval_episodes", 2)),

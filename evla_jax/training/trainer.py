@@ -289,20 +289,25 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
             over = budget_s > 0 and time.monotonic() - t_run > budget_s and micro % accum == 0
             due = [h for h in hooks if micro % accum == 0 and
                    (opt_step % max(int(h[0]), 1) == 0 or micro == total_micro or over)]
+            # the checkpoint first: a hook that fails (an evaluator error, say) leaves it saved
+            if micro % (config.train.save_every * accum) == 0 or micro == total_micro or stop.stop or over:
+                ckpt.save(micro, state, config=json.loads(config.to_json_best_effort()),
+                          dataset_statistics=statistics, data_position=source.state(), force=True)
             if due:
                 inflight.flush()  # the hooks read the state after this step
             for every, name, fn in due:
                 t_h = time.perf_counter()
-                vals = {k: float(v) for k, v in fn(built, state).items()}
+                try:
+                    vals = {k: float(v) for k, v in fn(built, state).items()}
+                except Exception:
+                    ckpt.close()  # finish writing the checkpoint just saved, then fail
+                    raise
                 row = {"step": micro, "kind": name, **vals, "seconds": time.perf_counter() - t_h}
                 history.append(row)
                 mlog.write(row)
                 hook_post.update({k.replace("val_", "v_"): f"{v:.3g}" for k, v in vals.items()
                                   if k in ("val_l1_ratio", "success")})
                 clock["t"] += time.perf_counter() - t_h  # the hook's time is not training throughput
-            if micro % (config.train.save_every * accum) == 0 or micro == total_micro or stop.stop or over:
-                ckpt.save(micro, state, config=json.loads(config.to_json_best_effort()),
-                          dataset_statistics=statistics, data_position=source.state(), force=True)
             if stop.stop:
                 break
             if over:

@@ -89,3 +89,23 @@ def test_missing_and_corrupt_checkpoints_are_clear_errors(tmp_path):
                 fh.truncate(max(os.path.getsize(path) // 3, 0))
     with pytest.raises(CheckpointError, match="corrupt"):
         Checkpointer(ckdir).restore(abstract)
+
+
+def test_a_failing_hook_leaves_the_checkpoint_of_its_step(tmp_path):
+    """A hook (the closed-loop check, say) that raises at a save step: the checkpoint of that step
+    is complete on disk, and the same command resumes from it."""
+    cfg = debug_config(str(tmp_path / "run"), steps=4)
+    cfg.train.save_every, cfg.train.async_save = 2, True  # the write still running when the hook fails
+
+    def boom(built, state):
+        if int(state.step) == 2:
+            raise RuntimeError("evaluator broke")
+        return {"x": 1.0}
+
+    with pytest.raises(RuntimeError, match="evaluator broke"):
+        trainer.run(cfg, progress=False, log=lambda s: None, hooks=((2, "check", boom),))
+    ckpt = Checkpointer(os.path.join(cfg.workdir, "checkpoints"))
+    assert ckpt.latest_step() == 2
+    ckpt.close()
+    resumed = trainer.run(cfg, progress=False, log=lambda s: None)
+    assert [h["step"] for h in resumed["history"] if h.get("kind", "train") == "train"] == [3, 4]
