@@ -71,6 +71,15 @@ def parse_ensemblers(text: str):
     return out
 
 
+def _eval_seed(cfg) -> int:
+    """The run's evaluation seed (config.seed + 200000 unless config.eval.seed is set; 200007 for
+    no run): disjoint from its training and validation episodes (training/pipeline.py)."""
+    if cfg is None:
+        return 7 + 200_000
+    ev = cfg.get("eval") or {}
+    return int(ev["seed"]) if ev.get("seed") is not None else int(cfg.get("seed", 7)) + 200_000
+
+
 def _trained_tasks(cfg):
     """The tasks the config trains on when it cuts the suite (configs/sim.py:cpu), else None."""
     c = cfg.get("collect") if cfg is not None else None
@@ -92,10 +101,6 @@ def main(argv):
     ckpt = _CKPT.value or (cfg.workdir if cfg is not None else None)
     out = _OUT.value or os.path.join(workdir, "eval")
     seeds = [int(s) for s in _SEEDS.value.split(",") if s.strip()]
-    if not seeds:
-        from evla_jax.training.run_status import _eval_seed
-
-        seeds = [_eval_seed(cfg)] if cfg is not None else [7 + 200_000]
     if ckpt and (_POLICY.value == "vla" or _BENCH.value == "libero") and not os.path.isdir(ckpt):
         what = f"--checkpoint={ckpt}" if _CKPT.value else f"the config's workdir {ckpt} (no --checkpoint)"
         raise ValueError(f"{what}: no such folder; train first (python train.py --config=...) or pass "
@@ -109,7 +114,8 @@ def main(argv):
         if not ckpt:
             raise app.UsageError("--checkpoint=DIR is required for --benchmark=libero")
         res = libero.run_libero(ckpt, suites=_LIBERO.value.split(","), trials=_TRIALS.value,
-                                ensemblers=parse_ensemblers(_ENS.value or "adahorizon"), seed=seeds[0],
+                                ensemblers=parse_ensemblers(_ENS.value or "adahorizon"),
+                                seed=seeds[0] if seeds else _eval_seed(cfg),
                                 workers=_WORKERS.value or None, out_dir=out, name=_NAME.value, step=_STEP.value)
         print(res["summary"])
         print(f"reports: {res['run_dir']}")
@@ -120,6 +126,10 @@ def main(argv):
         policy = P.load_policy(ckpt, step=_STEP.value, render_size=_RENDER.value or None)
     else:
         policy = P.ExpertPolicy() if _POLICY.value == "expert" else P.ZeroPolicy()
+    # without --config, the checkpoint's own saved config says the run's seeds and tasks
+    run_cfg = cfg if cfg is not None else getattr(policy, "run_config", None)
+    if not seeds:
+        seeds = [_eval_seed(run_cfg)]
     suites = _SUITES.value or ev.get("suite", "in_distribution")
     suites = list(rollout.GENERALIZATION) if suites == "generalization" else suites.split(",")
     ens = parse_ensemblers(_ENS.value or ALL)
@@ -129,7 +139,7 @@ def main(argv):
         num_envs=_NUM_ENVS.value or ev.get("num_envs", 32), seeds=seeds, backend=_BACKEND.value,
         max_steps=_MAX_STEPS.value or None, videos=_VIDEOS.value, render_size=_RENDER.value or None,
         tasks=[t for t in _TASKS.value.split(",") if t] or (
-            _trained_tasks(cfg) if all(rollout.resolve_suite(x) == "real" for x in suites) else None))
+            _trained_tasks(run_cfg) if all(rollout.resolve_suite(x) == "real" for x in suites) else None))
     result.meta.update(checkpoint=os.path.abspath(ckpt) if ckpt and _POLICY.value == "vla" else None,
                        command=" ".join(sys.argv))
     run_dir = report.write_report(out, result, _NAME.value)

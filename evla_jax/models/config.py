@@ -33,6 +33,7 @@ SIGLIP_STD = (0.5, 0.5, 0.5)
 VIT_SIZES = {
     "mu": (32, 3, 2, 64),
     "mu-so": (48, 3, 2, 96),
+    "mini": (96, 3, 2, 192),  # the CPU default's towers: cheap beside its decoder (configs/sim.py)
     "small": (256, 6, 4, 1024),
     "small-so": (288, 6, 4, 1072),
     "Ti": (192, 12, 3, 768),
@@ -314,8 +315,13 @@ _SIZES = {"debug": _debug, "small": _small, "7b": _7b}
 
 
 def get_model_config(name: str, **overrides) -> ModelConfig:
-    """'debug' | 'small' | '7b', with any field overridden (e.g. lora_rank=0, use_proprio=True)."""
+    """'debug' | 'small' | '7b', with any field overridden (e.g. lora_rank=0, use_proprio=True); a
+    tower (dino, siglip) may be given as a variant string ("Ti/14"), keeping the size's LayerScale."""
     if name not in _SIZES:
         raise ValueError(f"unknown model size {name!r}; use one of {sorted(_SIZES)}")
     base = _SIZES[name]()
+    for tower, make in (("dino", dinov2_config), ("siglip", siglip_config)):
+        if isinstance(overrides.get(tower), str):  # a variant name, e.g. dino="Ti/14" (run configs are JSON)
+            kw = {"layer_scale_init": getattr(base, tower).layer_scale_init} if tower == "dino" else {}
+            overrides = dict(overrides, **{tower: make(overrides[tower], **kw)})
     return dataclasses.replace(base, **overrides) if overrides else base

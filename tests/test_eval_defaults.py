@@ -1,0 +1,54 @@
+"""eval.py --checkpoint=RUN without --config: the run's own saved config gives the default seed (its
+evaluation stream, disjoint from its training episodes) and the tasks it trained on."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+CHILD = r'''
+import json, sys
+run_config = json.loads(sys.argv[2])
+sys.argv = ["eval.py", "--checkpoint=" + sys.argv[1], "--ensemblers=adahorizon"]
+import eval as E
+from absl import flags
+from evla_jax.evaluation import policy as P, sweep
+
+class Fake:
+    pass
+
+fake = Fake(); fake.run_config = run_config
+P.load_policy = lambda *a, **k: fake
+got = {}
+
+def fake_sweep(policy, suites, cells, **kw):
+    got.update(seeds=kw["seeds"], tasks=kw["tasks"])
+    raise SystemExit(0)
+
+sweep.run_sweep = fake_sweep
+flags.FLAGS(sys.argv)
+try:
+    E.main([])
+except SystemExit:
+    pass
+print("RESULT", json.dumps(got))
+'''
+
+
+@pytest.mark.parametrize("run_config, seeds, tasks", [
+    ({"seed": 11, "collect": {"tasks": "open_drawer,close_drawer"}, "eval": {}}, [200011],
+     ["open_drawer", "close_drawer"]),
+    ({"seed": 11, "collect": {"tasks": ""}, "eval": {"seed": 5}}, [5], None),
+])
+def test_checkpoint_alone_evaluates_on_the_runs_evaluation_seed_and_tasks(tmp_path, run_config, seeds, tasks):
+    env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+    p = subprocess.run([sys.executable, "-c", CHILD, str(tmp_path), json.dumps(run_config)], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    got = json.loads(p.stdout.split("RESULT", 1)[1])
+    assert got == {"seeds": seeds, "tasks": tasks}
+    assert seeds[0] != run_config["seed"]  # never the collection seed
