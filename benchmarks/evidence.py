@@ -1,0 +1,313 @@
+"""The paper's evidence re-measured in the twin with a trained policy (issue 25), one resumable run.
+
+  python benchmarks/evidence.py --checkpoint runs/sim_cpu --out runs/sim_cpu/evidence      # CPU
+  python benchmarks/evidence.py --platform gpu --checkpoint RUN --out $OUT/evidence \
+      --budget iv=240,iii=120,thresholds=150,quality=60 --time_budget_s 560                 # GPU
+  python benchmarks/evidence.py --report --out runs/sim_cpu/evidence       # tables from the log only
+
+Stages (--tables, in this order):
+  iv          the six ensemblers on the in-distribution suite, >= 500 episodes per cell by default
+  iii         AdaHorizon on ood_tasks, ood_environments, static and dynamic distractors (>= 200
+              each); the in-distribution row is Table IV's AdaHorizon cell (same policy, seeds)
+  thresholds  the Calibrator (evla_jax/actions/calibrate.py) on VALIDATION seeds, then the grid
+              threshold x replan threshold x min_actions (+ the Calibrator's pick) on the
+              evaluation seeds; the threshold is a per-env state row of one compiled program, each
+              (replan, min_actions) pair one ensembler group of the same batch
+  quality     Table IV again at earlier checkpoints of the run (--quality_steps)
+Seeds: round r of every stage runs seed eval_seed(config) + r (training/pipeline.py: the
+evaluation stream, disjoint from training and validation), episodes 0..per_cell-1, the same in
+every cell and checkpoint (paired). Tasks: --tasks, default the run's trained tasks (eval_tasks).
+
+Every episode is appended to --out/episodes.jsonl as its batch completes (evaluation/evidence.py:
+kill -9 at any time, rerun the same command, finished batches are kept, the rest redone). Then
+--out/report.md, --out/pareto.png, --out/summary.json are re-made from that log alone, and a
+record is appended to benchmarks/results/evidence_<platform>.json (--no-write: not).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import os
+import platform as py_platform
+import sys
+import tempfile
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+TABLES = ("iv", "iii", "thresholds", "quality")
+OOD = ("ood_tasks", "ood_environments", "static_distractors", "dynamic_distractors")
+
+
+def _floats(s):
+    return [float(x) for x in s.split(",") if x]
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", help="RUN_DIR[:STEP], the policy of Tables IV / III / thresholds (default step: latest)")
+    p.add_argument("--policy", choices=["vla", "zero", "expert"], default="vla",
+                   help="vla: --checkpoint; zero / expert: the test policies (harness checks, no checkpoint)")
+    p.add_argument("--platform", choices=["cpu", "gpu"], default="cpu")
+    p.add_argument("--backend", choices=["cpu", "mjx"], default="cpu",
+                   help="cpu: MuJoCo C envs, the policy batched on the device (no per-task compile); mjx: "
+                        "one jitted scan per task (compiles once per task and layout)")
+    p.add_argument("--batching", choices=["shared", "per_cell"], default=None,
+                   help="Table IV: all cells in one batch (one compile) or one batch per cell (wall time "
+                        "per cell); default per_cell on cpu, shared on gpu")
+    p.add_argument("--tables", default="iv,iii,thresholds,quality")
+    p.add_argument("--ensemblers", default=",".join(("cont", "ar", "adahorizon", "act_temporal", "cogact", "hybridvla")),
+                   help="Table IV's cells (default: the six of the paper; AdaHorizon is the reference)")
+    p.add_argument("--tasks", default=None, help="comma-separated task names (default: the run's trained tasks)")
+    p.add_argument("--episodes_per_task", type=int, default=None,
+                   help="Table IV (and quality) episodes per task and cell (default: >= --iv_min / tasks)")
+    p.add_argument("--iii_episodes_per_task", type=int, default=None)
+    p.add_argument("--thr_episodes_per_task", type=int, default=None)
+    p.add_argument("--calib_episodes_per_task", type=int, default=None)
+    p.add_argument("--quality_episodes_per_task", type=int, default=None)
+    p.add_argument("--iv_min", type=int, default=500, help="episodes per cell Table IV aims at")
+    p.add_argument("--iii_min", type=int, default=200)
+    p.add_argument("--thr_min", type=int, default=100)
+    p.add_argument("--calib_min", type=int, default=48)
+    p.add_argument("--quality_min", type=int, default=200)
+    p.add_argument("--num_envs", type=int, default=None, help="envs per batch (default: 12 on cpu, 192 on gpu)")
+    p.add_argument("--grid_thresholds", default="0.015,0.03,0.06")
+    p.add_argument("--grid_replans", default="0.03,0.06,0.12")
+    p.add_argument("--grid_min_actions", default="2,4")
+    p.add_argument("--quality_steps", default="auto",
+                   help="'auto' (the run's first and middle saved steps before the final), 'none', or S1,S2")
+    p.add_argument("--seed", type=int, default=None, help="override the evaluation seed stream's start")
+    p.add_argument("--max_steps", type=int, default=0, help="cap every episode (rehearsals, tests)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--budget", default="", help="per-stage seconds, e.g. iv=600,iii=300,thresholds=300,quality=200")
+    p.add_argument("--time_budget_s", type=float, default=0.0, help="the whole run's seconds (0: no limit)")
+    p.add_argument("--report", action="store_true", help="only re-make the report from --out/episodes.jsonl")
+    p.add_argument("--no-write", action="store_true", help="append no record to benchmarks/results/")
+    a = p.parse_args(argv)
+    a.tables = [t for t in a.tables.split(",") if t]
+    a.ensemblers = [e for e in a.ensemblers.split(",") if e]
+    if "adahorizon" not in a.ensemblers:
+        p.error("--ensemblers must include adahorizon (the reference of the paired tests)")
+    bad = [t for t in a.tables if t not in TABLES]
+    if bad:
+        p.error(f"--tables {bad}: use some of {','.join(TABLES)}")
+    gpu = a.platform == "gpu"
+    a.batching = a.batching or ("shared" if gpu else "per_cell")
+    a.num_envs = a.num_envs or (192 if gpu else 12)
+    try:
+        a.budget = {k: float(v) for k, v in (kv.split("=") for kv in a.budget.split(",") if kv)}
+    except ValueError:
+        p.error(f"--budget {a.budget!r}: write stage=seconds pairs, e.g. iv=600,iii=300")
+    if set(a.budget) - set(TABLES):
+        p.error(f"--budget names {sorted(set(a.budget) - set(TABLES))}: stages are {','.join(TABLES)}")
+    if not a.report and a.policy == "vla" and not a.checkpoint:
+        p.error("--checkpoint RUN_DIR[:STEP] is needed (or --policy zero|expert, or --report)")
+    return a
+
+
+def split_checkpoint(spec: str):
+    run, _, step = spec.rpartition(":")
+    return (run, int(step)) if run and step.isdigit() else (spec, None)
+
+
+def run_info(run: str, step):
+    """(step, config) of a checkpoint, from its JSON items only (no weights read)."""
+    import ml_collections
+
+    from evla_jax.training.checkpoints import Checkpointer, checkpoint_dir
+
+    ck = Checkpointer(checkpoint_dir(run), async_save=False)
+    try:
+        steps = sorted(ck.all_steps())
+        step = ck._resolve(step)
+        cfg = ml_collections.ConfigDict(ck.restore_metadata(step)["config"])
+    finally:
+        ck.close()
+    return step, cfg, steps
+
+
+def _per_task(explicit, target, n_tasks):
+    return explicit if explicit else max(1, math.ceil(target / n_tasks))
+
+
+def _write_json(path, obj):
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), prefix=".evidence_", suffix=".json")
+    with os.fdopen(fd, "w") as f:
+        json.dump(obj, f, indent=1, default=str)
+    os.chmod(tmp, 0o644)  # mkstemp makes 0600
+    os.replace(tmp, path)
+
+
+def _check_plan(meta, key, sig):
+    old = meta.setdefault("plans", {}).get(key)
+    if old is not None and {k: v for k, v in old.items() if k != "rounds"} != {k: v for k, v in sig.items() if k != "rounds"}:
+        diff = {k: (old.get(k), sig.get(k)) for k in sig if k != "rounds" and old.get(k) != sig.get(k)}
+        raise SystemExit(f"{key}: this --out was started with other settings {diff} (was, now); rerun with the "
+                         f"same flags to resume (more episodes are fine), or use a new --out")
+    meta["plans"][key] = sig
+
+
+def main(argv=None):
+    a = parse_args(argv)
+    if a.platform == "cpu":
+        os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    os.makedirs(a.out, exist_ok=True)
+    meta_path = os.path.join(a.out, "meta.json")
+    meta = json.load(open(meta_path)) if os.path.exists(meta_path) else {"runs": []}
+    if a.report:
+        return report(a, meta)
+    import jax
+
+    from evla_jax.evaluation import evidence as ev
+    from evla_jax.evaluation import policy as P
+    from evla_jax.sim import tasks as sim_tasks
+    from evla_jax.training import pipeline
+
+    dev = jax.devices()[0]
+    card = getattr(dev, "device_kind", str(dev))
+    t_start = time.monotonic()
+    deadline = t_start + a.time_budget_s if a.time_budget_s else None
+    say = lambda s: print(s, flush=True)  # noqa: E731
+    # ---- the policy, its seeds and tasks
+    if a.policy == "vla":
+        run, step = split_checkpoint(a.checkpoint)
+        step, cfg, steps = run_info(run, step)
+        final = f"step_{step}"
+        seed0 = pipeline.eval_seed(cfg) if a.seed is None else a.seed
+        val0 = pipeline.val_seed(cfg)
+        trained = pipeline.eval_tasks(cfg)
+        policies = {final: lambda s=step: P.load_policy(run, step=s)}
+    else:
+        run, steps, final = None, [], a.policy
+        seed0 = 200_007 if a.seed is None else a.seed
+        val0, trained = seed0 - 100_000, None
+        policies = {final: (P.ZeroPolicy if a.policy == "zero" else P.ExpertPolicy)}
+    tasks = [t for t in a.tasks.split(",") if t] if a.tasks else trained
+    ind = ev.suite_task_names("in_distribution", tasks)
+    quality = []
+    if "quality" in a.tables and run is not None and a.quality_steps != "none":
+        earlier = [s for s in steps if s < step]
+        qs = ([earlier[0], earlier[len(earlier) // 2]] if len(earlier) > 2 else earlier) if a.quality_steps == "auto" \
+            else [int(x) for x in a.quality_steps.split(",")]
+        quality = sorted(set(qs) - {step})
+        for s in quality:
+            if s not in steps:
+                raise SystemExit(f"--quality_steps {s}: not a saved step of {run} (steps there: {steps})")
+            policies[f"step_{s}"] = lambda s=s: P.load_policy(run, step=s)
+    log = ev.EpisodeLog(a.out)
+    if log.dropped:
+        say(f"resume: dropped {log.dropped} lines of unfinished batches (torn or partial); they are redone")
+    say(f"evidence: policy {final} ({run or a.policy}), {card}, backend {a.backend}, batching {a.batching}, "
+        f"tasks {ind}, evaluation seeds from {seed0}, {len(log.done)} batches already done")
+    shared = a.batching == "shared"
+    mk = lambda e: ev.sweep.make_cells(list(e))  # noqa: E731
+    n_before = sum(len(v) for v in log.done.values())
+
+    spent = dict.fromkeys(TABLES, 0.0)
+
+    def stage(name, ckpt, units, key):
+        """Run the units of one stage not in the log yet, under what is left of --budget[key]."""
+        sig = {"per_cell": units[0].per_cell, "seed0": units[0].seed, "tasks": sorted({u.suite + "/" + u.task for u in units}),
+               "cells": sorted({c.label for u in units for c in u.cells}), "max_steps": a.max_steps,
+               "backend": a.backend, "rounds": max(u.round for u in units) + 1}
+        _check_plan(meta, f"{name}|{ckpt}|{units[0].suite}", sig)
+        _write_json(meta_path, meta)
+        done = sum(u.uid in log.done for u in units)
+        say(f"[{name} {ckpt} {units[0].suite}] {len(units)} batches ({done} done), {units[0].per_cell} episodes "
+            f"per cell in each")
+        if done == len(units):
+            return True
+        left = a.budget[key] - spent[key] if key in a.budget else None
+        if left is not None and left <= 0:
+            say(f"  budget of {key} spent: {len(units) - done} batches left (rerun to resume)")
+            return False
+        t0 = time.monotonic()
+        pol = loaded[ckpt] if ckpt in loaded else loaded.setdefault(ckpt, policies[ckpt]())
+        r = ev.run_units(pol, units, log, backend=a.backend, max_steps=a.max_steps or None, budget_s=left,
+                         deadline=deadline, say=say)
+        spent[key] += time.monotonic() - t0
+        return r["left"] == 0
+
+    loaded, complete = {}, {}
+    if "iv" in a.tables:
+        units = ev.plan("iv", final, "in_distribution", tasks, mk(a.ensemblers),
+                        _per_task(a.episodes_per_task, a.iv_min, len(ind)), a.num_envs, seed0, shared)
+        complete["iv"] = stage("iv", final, units, "iv")
+    if "iii" in a.tables:
+        ok = True
+        for suite in (OOD if "iv" in a.tables else ("in_distribution",) + OOD):
+            n = len(ev.suite_task_names(suite, tasks))
+            units = ev.plan("iii", final, suite, tasks, mk(["adahorizon"]),
+                            _per_task(a.iii_episodes_per_task, a.iii_min, n), a.num_envs, seed0, True)
+            ok = stage("iii", final, units, "iii") and ok
+        complete["iii"] = ok
+    if "thresholds" in a.tables:
+        cal = ev.plan("calibrate", final, "in_distribution", tasks, mk(["adahorizon"]),
+                      _per_task(a.calib_episodes_per_task, a.calib_min, len(ind)), a.num_envs, val0, True)
+        ok = stage("calibrate", final, cal, "thresholds")
+        if ok:
+            pick = ev.calibrated_pick([r for u in cal for r in log.done[u.uid]])
+            meta["calibrated"] = pick
+            say(f"[calibrate] the Calibrator's pick (75th / 90th percentile of the MADs of successful "
+                f"validation episodes): {pick}")
+            cells = ev.grid_cells(_floats(a.grid_thresholds), _floats(a.grid_replans),
+                                  [int(x) for x in _floats(a.grid_min_actions)], pick)
+            units = ev.plan("thresholds", final, "in_distribution", tasks, cells,
+                            _per_task(a.thr_episodes_per_task, a.thr_min, len(ind)), a.num_envs, seed0, True)
+            ok = stage("thresholds", final, units, "thresholds")
+        complete["thresholds"] = ok
+    if quality:
+        ok = True
+        for s in quality:
+            units = ev.plan("iv", f"step_{s}", "in_distribution", tasks, mk(a.ensemblers),
+                            _per_task(a.quality_episodes_per_task, a.quality_min, len(ind)), a.num_envs, seed0, shared)
+            ok = stage("iv", f"step_{s}", units, "quality") and ok
+        complete["quality"] = ok
+    seconds = time.monotonic() - t_start
+    n_new = sum(len(v) for v in log.done.values()) - n_before
+    meta["runs"].append({"date": datetime.datetime.now().isoformat(timespec="seconds"), "command": " ".join(sys.argv),
+                         "card": card, "host": py_platform.node(), "cpus": os.cpu_count(), "jax": jax.__version__,
+                         "checkpoint": a.checkpoint, "policy": a.policy, "backend": a.backend, "batching": a.batching,
+                         "seed0": seed0, "val_seed0": val0, "tasks": ind, "seconds": round(seconds, 1),
+                         "episodes_run": n_new, "complete": complete})
+    meta["final"] = final
+    _write_json(meta_path, meta)
+    rep = report(a, meta)
+    rec = {k: meta["runs"][-1][k] for k in ("date", "command", "card", "host", "cpus", "jax", "seconds", "episodes_run",
+                                            "complete")}
+    rec.update(out=os.path.abspath(a.out), episodes_per_s=round(n_new / max(seconds, 1e-9), 3))
+    say(f"ran {n_new} episodes in {seconds:.0f} s ({rec['episodes_per_s']} episodes/s); complete: {complete}")
+    if not a.no_write:
+        path = os.path.join(ROOT, "benchmarks", "results", f"evidence_{a.platform}.json")
+        hist = json.load(open(path)) if os.path.exists(path) else []
+        _write_json(path, hist + [rec])
+    return rep
+
+
+def report(a, meta):
+    from evla_jax.evaluation import evidence, evidence_report
+
+    recs = evidence.read_records(a.out)
+    runs = meta.get("runs", [])
+    info = {}
+    if runs:
+        last = runs[-1]
+        info = {"checkpoint": last.get("checkpoint") or last.get("policy"), "evaluation seeds": f"{last['seed0']} + round",
+                "Calibrator seeds (validation)": f"{last['val_seed0']} + round", "tasks": ", ".join(last["tasks"]),
+                "backend / batching": f"{last['backend']} / {last['batching']}",
+                "runs": "; ".join(f"{r['date']} {r['card']} {r['seconds']} s" for r in runs),
+                "Calibrator's pick (threshold, replan; min_actions 4)": meta.get("calibrated", "not run")
+                if meta.get("calibrated", "not run") is not None else "none (no validation episode succeeded)",
+                "episodes in the log": len(recs)}
+    out = evidence_report.make_report(recs, a.out, meta.get("final"), info)
+    summary = {k: v for k, v in out.items() if k != "markdown"}
+    _write_json(os.path.join(a.out, "summary.json"), summary)
+    print(out["markdown"])
+    return out
+
+
+if __name__ == "__main__":
+    main()

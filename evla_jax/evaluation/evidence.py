@@ -1,0 +1,307 @@
+"""The paper's evidence re-measured in the twin (issue 25): planned work units, paired seeds, and
+an append-only episode log that a killed run resumes from.
+
+A *unit* is one batch the existing evaluator runs (sweep.run_sweep for one task and one seed, or
+rollout.run_batch for a calibration batch): stage, checkpoint, suite, task, round r, the cells it
+holds side by side and `per_cell` episodes of each. Round r of every stage uses seed
+`seed0 + r` and episode ids 0 .. per_cell-1, so the episode key (rollout.episode_keys: seed,
+suite, task, episode) of an episode is the same in every cell, every checkpoint and every
+batching: cells are compared on the same episodes (paired). `seed0` is the caller's: the
+evaluation stream (training.pipeline.eval_seed) for the tables, the validation stream for the
+Calibrator, which must not see the evaluation episodes.
+
+EpisodeLog (episodes.jsonl): one JSON line per episode; a unit's lines are written by ONE append
+and fsync'd. On open, lines that do not parse (a torn last line after kill -9) and units with
+fewer lines than their size are dropped and the file is rewritten atomically without them, so a
+rerun redoes exactly the unfinished units and never duplicates an episode.
+
+This file runs batches and writes the log; tables, tests and plots are evidence_report.py's. It
+imports nothing of evla_jax.training (the benchmarks/ script derives the seeds from the config).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from evla_jax.evaluation import rollout, sweep
+from evla_jax.sim import tasks as sim_tasks
+
+ENSEMBLERS = ("cont", "ar", "adahorizon", "act_temporal", "cogact", "hybridvla")  # paper Table IV
+GENERALIZATION = rollout.GENERALIZATION  # paper Table III rows
+PAPER_DEFAULT = {"threshold": 0.03, "replan_threshold": 0.06, "min_actions": 4}  # SPEC section 3
+STAGES = ("iv", "iii", "calibrate", "thresholds")
+
+
+@dataclasses.dataclass(frozen=True)
+class Unit:
+    stage: str
+    checkpoint: str
+    suite: str  # a Table III name ("in_distribution", ...)
+    task: str
+    round: int
+    seed: int
+    cells: tuple  # sweep.Cell, side by side in one batch
+    per_cell: int
+
+    @property
+    def uid(self) -> str:
+        cells = "+".join(c.label for c in self.cells)
+        return f"{self.stage}|{self.checkpoint}|{self.suite}|{self.task}|r{self.round}|s{self.seed}|n{self.per_cell}|{cells}"
+
+    @property
+    def size(self) -> int:
+        return self.per_cell * len(self.cells)
+
+
+def cell_params(cell: sweep.Cell) -> dict | None:
+    """AdaHorizon's (threshold, replan_threshold, min_actions) of a cell (None for other ensemblers)."""
+    if cell.ensembler != "adahorizon":
+        return None
+    opts = dict(cell.options)
+    p = dict(PAPER_DEFAULT, **{k: opts[k] for k in ("replan_threshold", "min_actions") if k in opts})
+    p["threshold"] = float(cell.threshold if cell.threshold is not None else opts.get("threshold", p["threshold"]))
+    return {"threshold": float(p["threshold"]), "replan_threshold": float(p["replan_threshold"]),
+            "min_actions": int(p["min_actions"])}
+
+
+def grid_cells(thresholds: Sequence[float], replans: Sequence[float], min_actions: Sequence[int],
+               calibrated: tuple[float, float] | None = None) -> list[sweep.Cell]:
+    """The AdaHorizon grid as sweep cells: the threshold is a per-env state row (the grid's traced
+    axis: one compiled program serves every threshold); each (replan_threshold, min_actions) pair
+    is one ensembler group of the same batch (static configuration). `calibrated` (threshold,
+    replan) adds the Calibrator's pick (min_actions 4) as one more cell."""
+    specs = [{"name": "adahorizon", "replan_threshold": float(r), "min_actions": int(m)}
+             for m in min_actions for r in replans]
+    cells = sweep.make_cells(specs, [float(t) for t in thresholds])
+    if calibrated is not None:
+        t, r = (float(f"{x:.4g}") for x in calibrated)
+        cells += sweep.make_cells([{"name": "adahorizon", "replan_threshold": r}], [t])
+    return cells
+
+
+def plan(stage: str, checkpoint: str, suite: str, task_names: Sequence[str] | None, cells: Sequence[sweep.Cell],
+         episodes_per_task: int, num_envs: int, seed0: int, shared: bool = True) -> list[Unit]:
+    """Units of one stage, round-major (round r covers every task and cell before round r+1 starts,
+    so a budget-cut stage is balanced). shared: every cell in one batch (one compile per layout;
+    the wall time is the batch's), else one batch per cell (wall time per cell, more compiles).
+    per_cell = num_envs // cells per batch (at least 1, at most episodes_per_task); rounds =
+    ceil(episodes_per_task / per_cell), so each (cell, task) gets >= episodes_per_task episodes."""
+    if episodes_per_task < 1 or num_envs < 1:
+        raise ValueError(f"episodes_per_task={episodes_per_task}, num_envs={num_envs}: both must be >= 1")
+    if stage not in STAGES:
+        raise ValueError(f"stage {stage!r}: use one of {STAGES}")
+    names = suite_task_names(suite, task_names)
+    batches = [tuple(cells)] if shared else [(c,) for c in cells]
+    per_cell = max(1, min(episodes_per_task, num_envs // len(batches[0])))
+    rounds = -(-episodes_per_task // per_cell)
+    return [Unit(stage, checkpoint, suite, t, r, int(seed0) + r, b, per_cell)
+            for r in range(rounds) for t in names for b in batches]
+
+
+def suite_task_names(suite: str, task_names: Sequence[str] | None) -> list[str]:
+    """The tasks of `suite` among `task_names` (None: all). The OOD-task suite shares no name with
+    the trained suite, so it always runs whole; the other suites are the trained tasks in new
+    conditions and keep the same subset."""
+    all_names = [t.name for t in sim_tasks.suite(rollout.resolve_suite(suite))]
+    if not task_names or rollout.resolve_suite(suite) == "ood_tasks":
+        return all_names
+    unknown = [n for n in task_names if n not in all_names]
+    if unknown:
+        raise ValueError(f"tasks {unknown} are not in suite {suite!r}: use names of {all_names}")
+    return [n for n in all_names if n in task_names]
+
+
+def _task(suite: str, name: str, max_steps: int | None):
+    sim_suite = rollout.resolve_suite(suite)
+    names = [t.name for t in sim_tasks.suite(sim_suite)]
+    task = sim_tasks.suite(sim_suite)[names.index(name)]
+    if max_steps:
+        task = dataclasses.replace(task, max_steps=min(task.max_steps, int(max_steps)))
+    return sim_suite, names.index(name), task
+
+
+def key_bits(seed: int, sim_suite: str, task_index: int, episodes) -> list[list[int]]:
+    import jax
+
+    keys = rollout.episode_keys(seed, sim_suite, task_index, np.asarray(episodes))
+    return np.asarray(jax.random.key_data(keys)).tolist()
+
+
+def run_unit(policy, unit: Unit, backend: str = "cpu", max_steps: int | None = None) -> list[dict]:
+    """Run one unit with the existing evaluator; returns its episode records (sweep's record plus
+    stage, checkpoint, unit, round, key, policy_calls, steps, actions_per_call, wall_s)."""
+    t0 = time.perf_counter()
+    sim_suite, index, task = _task(unit.suite, unit.task, max_steps)
+    if unit.stage == "calibrate":
+        recs = _calibration_batch(policy, unit, task, sim_suite, index, backend)
+    else:
+        res = sweep.run_sweep(policy, [unit.suite], list(unit.cells), episodes_per_task=unit.per_cell,
+                              num_envs=unit.size, seeds=[unit.seed], backend=backend, max_steps=max_steps,
+                              videos=0, mad_traces=0, progress=False, tasks=[unit.task])
+        recs = res.records
+    wall = time.perf_counter() - t0
+    keys = key_bits(unit.seed, sim_suite, index, range(unit.per_cell))
+    by_label = {c.label: c for c in unit.cells}
+    out = []
+    for r in recs:
+        calls = int(r["queries"])
+        out.append(dict(r, stage=unit.stage, checkpoint=unit.checkpoint, unit=unit.uid, unit_size=unit.size,
+                        round=unit.round, key=keys[r["episode"]], params=cell_params(by_label[r["cell"]]),
+                        policy_calls=calls, steps=int(r["length"]),
+                        actions_per_call=(int(r["length"]) / calls) if calls else 0.0,
+                        wall_s=wall / unit.size, batch_wall_s=round(wall, 3)))
+    if len(out) != unit.size:
+        raise RuntimeError(f"unit {unit.uid} gave {len(out)} episodes, expected {unit.size}")
+    return out
+
+
+def _calibration_batch(policy, unit: Unit, task, sim_suite: str, index: int, backend: str) -> list[dict]:
+    """AdaHorizon at its defaults on one batch; each record keeps the MAD of every chunk the
+    episode queried ("queries K"), what the Calibrator reads."""
+    from evla_jax.actions.ensemblers import ensembler_from_config
+    from evla_jax.evaluation import control
+
+    (cell,) = unit.cells
+    policy.bind([task.instruction])
+    ens = ensembler_from_config({"name": cell.ensembler, **dict(cell.options)})
+    groups = [control.Group(ens, unit.per_cell)]
+    keys = rollout.episode_keys(unit.seed, sim_suite, index, np.arange(unit.per_cell))
+    render = bool(policy.needs_images)
+    res = rollout.run_batch(backend, policy, groups, task, 0, keys, render_size=policy.image_size or 64,
+                            render=render)
+    recs = []
+    for row in range(unit.per_cell):
+        q = res.query[:, row]
+        h = res.horizon[q, row]
+        recs.append({"suite": unit.suite, "sim_suite": sim_suite, "task": task.name, "instruction": task.instruction,
+                     "cell": cell.label, "ensembler": cell.ensembler, "threshold": cell.threshold,
+                     "seed": unit.seed, "episode": row, "success": bool(res.success[row]),
+                     "length": int(res.length[row]), "max_steps": task.max_steps, "queries": int(res.queries[row]),
+                     "mean_horizon": float(h.mean()) if h.size else 0.0,
+                     "mads": np.round(res.mad[q, row].astype(np.float64), 6).tolist()})
+    return recs
+
+
+# ------------------------------------------------------------------------------------ the episode log
+
+class EpisodeLog:
+    """episodes.jsonl under `out_dir` (module docstring). `done` maps unit uid -> its records."""
+
+    def __init__(self, out_dir: str):
+        os.makedirs(out_dir, exist_ok=True)
+        self.path = os.path.join(out_dir, "episodes.jsonl")
+        self.done: dict[str, list[dict]] = {}
+        self.dropped = 0
+        self._load()
+
+    def _load(self):
+        if not os.path.exists(self.path):
+            return
+        with open(self.path, "rb") as f:
+            self.done, bad = _complete_units(f.read())
+        self.dropped = bad
+        if bad:  # rewrite without the unfinished units: the rerun appends them whole
+            tmp = self.path + f".tmp-{os.getpid()}"
+            with open(tmp, "w") as f:
+                for recs in self.done.values():
+                    f.writelines(json.dumps(r) + "\n" for r in recs)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, self.path)
+
+    def append(self, unit: Unit, records: list[dict]) -> None:
+        blob = "".join(json.dumps(r) + "\n" for r in records).encode()
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, blob)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        self.done[unit.uid] = records
+
+    def records(self) -> list[dict]:
+        return [r for recs in self.done.values() for r in recs]
+
+
+def read_records(out_dir: str) -> list[dict]:
+    """Every episode of the complete units in out_dir/episodes.jsonl (read only: torn or partial
+    units are skipped, the file is not rewritten)."""
+    path = os.path.join(out_dir, "episodes.jsonl")
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path} does not exist: run benchmarks/evidence.py with this --out first")
+    with open(path, "rb") as f:
+        done, _ = _complete_units(f.read())
+    return [r for recs in done.values() for r in recs]
+
+
+def _complete_units(data: bytes) -> tuple[dict[str, list[dict]], int]:
+    """({uid: records} of the units whose every (cell, episode) is present, the first copy of each;
+    the number of lines left out: unparsable (a torn last line), partial units, duplicates)."""
+    lines = data.split(b"\n")
+    bad = 1 if lines.pop().strip() else 0  # b"" when the file ends with a newline, else a torn line
+    by_unit: dict[str, list[dict]] = {}
+    for ln in lines:
+        try:
+            rec = json.loads(ln)
+            by_unit.setdefault(rec["unit"], []).append(rec)
+        except (ValueError, KeyError, TypeError):
+            bad += 1
+    done = {}
+    for uid, recs in by_unit.items():
+        uniq: dict = {}
+        for r in recs:
+            uniq.setdefault((r["cell"], r["episode"]), r)
+        if len(uniq) == recs[0]["unit_size"]:
+            done[uid] = list(uniq.values())
+        bad += len(recs) - (len(uniq) if uid in done else 0)
+    return done, bad
+
+
+def run_units(policy, units: Sequence[Unit], log: EpisodeLog, *, backend: str = "cpu",
+              max_steps: int | None = None, budget_s: float | None = None,
+              deadline: float | None = None, say: Callable[[str], None] = print) -> dict:
+    """Run the units not yet in `log`, in order, appending each as it completes. A unit starts only
+    while its stage budget (`budget_s` from now) and the absolute `deadline` (time.monotonic())
+    leave room for the slowest unit seen so far. Returns {"run", "skipped", "left", "seconds"}."""
+    t0 = time.monotonic()
+    todo = [u for u in units if u.uid not in log.done]
+    slowest, ran = 0.0, 0
+    warm: set = set()
+    for i, u in enumerate(todo):
+        now = time.monotonic()
+        if (budget_s is not None and now - t0 + slowest > budget_s) or (deadline is not None and now + slowest > deadline):
+            say(f"  budget reached: {len(todo) - i} of {len(units)} units of this stage left (rerun to resume)")
+            return {"run": ran, "skipped": len(units) - len(todo), "left": len(todo) - i, "seconds": now - t0}
+        t_u = time.monotonic()
+        recs = run_unit(policy, u, backend, max_steps)
+        layout = (u.stage == "calibrate", tuple(c.label for c in u.cells), u.per_cell,
+                  u.task if backend == "mjx" else None)
+        for r in recs:  # the first batch of a layout in a process includes its compile
+            r["warm"] = layout in warm
+        warm.add(layout)
+        log.append(u, recs)
+        dt = time.monotonic() - t_u
+        slowest, ran = max(slowest, dt), ran + 1
+        ok = sum(r["success"] for r in recs)
+        say(f"  [{u.stage} {u.checkpoint}] {u.suite}/{u.task} round {u.round} (seed {u.seed}): "
+            f"{ok}/{len(recs)} successes, {dt:.1f} s")
+    return {"run": ran, "skipped": len(units) - len(todo), "left": 0, "seconds": time.monotonic() - t0}
+
+
+def calibrated_pick(records: Sequence[dict], threshold_pct: float = 75.0, replan_pct: float = 90.0):
+    """The Calibrator's (threshold, replan_threshold) from the calibration episodes (stage
+    "calibrate"), pooled over tasks: one point of the grid, min_actions at the paper's 4. None if
+    no calibration episode succeeded."""
+    from evla_jax.actions.calibrate import Calibrator
+
+    cal = Calibrator(threshold_pct=threshold_pct, replan_pct=replan_pct)
+    for r in records:
+        if r["stage"] == "calibrate" and r.get("mads"):
+            cal.add_episode("all", r["mads"], r["success"])
+    return cal.thresholds().get("all")
