@@ -84,6 +84,11 @@ def parse_args(argv=None):
     p.add_argument("--out", required=True)
     p.add_argument("--budget", default="", help="per-stage seconds, e.g. iv=600,iii=300,thresholds=300,quality=200")
     p.add_argument("--time_budget_s", type=float, default=0.0, help="the whole run's seconds (0: no limit)")
+    p.add_argument("--seed_from", default=None,
+                   help="a folder of an earlier (partial) run, copied into --out when --out has no log yet "
+                        "(a GPU call resumes what the previous call brought back)")
+    p.add_argument("--jax_cache", default=None,
+                   help="a folder for JAX's persistent compilation cache (a resumed run skips the compiles)")
     p.add_argument("--report", action="store_true", help="only re-make the report from --out/episodes.jsonl")
     p.add_argument("--no-write", action="store_true", help="append no record to benchmarks/results/")
     a = p.parse_args(argv)
@@ -155,12 +160,21 @@ def main(argv=None):
     if a.platform == "cpu":
         os.environ.setdefault("JAX_PLATFORMS", "cpu")
     os.makedirs(a.out, exist_ok=True)
+    if a.seed_from and not os.path.exists(os.path.join(a.out, "episodes.jsonl")):
+        import shutil
+
+        for name in ("episodes.jsonl", "meta.json"):
+            if os.path.exists(os.path.join(a.seed_from, name)):
+                shutil.copyfile(os.path.join(a.seed_from, name), os.path.join(a.out, name))
     meta_path = os.path.join(a.out, "meta.json")
     meta = json.load(open(meta_path)) if os.path.exists(meta_path) else {"runs": []}
     if a.report:
         return report(a, meta)
     import jax
 
+    if a.jax_cache:
+        jax.config.update("jax_compilation_cache_dir", a.jax_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     from evla_jax.evaluation import evidence as ev
     from evla_jax.evaluation import policy as P
     from evla_jax.sim import tasks as sim_tasks
@@ -205,11 +219,35 @@ def main(argv=None):
     shared = a.batching == "shared"
     mk = lambda e: ev.sweep.make_cells(list(e))  # noqa: E731
     n_before = sum(len(v) for v in log.done.values())
+    # this run's entry, written now and completed at the end (a killed run stays "complete": null)
+    this_run = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "command": " ".join(sys.argv),
+                "card": card, "host": py_platform.node(), "cpus": os.cpu_count(), "jax": jax.__version__,
+                "checkpoint": a.checkpoint, "policy": a.policy, "backend": a.backend, "batching": a.batching,
+                "seed0": seed0, "val_seed0": val0, "tasks": ind, "seconds": None, "cpu_s": None,
+                "episodes_run": None, "complete": None}
+    meta["runs"].append(this_run)
+    meta["final"] = final
+    _write_json(meta_path, meta)
 
     spent = dict.fromkeys(TABLES, 0.0)
 
+    def get_policy(ckpt):
+        if ckpt not in loaded:
+            loaded[ckpt] = policies[ckpt]()
+        return loaded[ckpt]
+
+    def promptable(ckpt, suite, names):
+        """The tasks of `names` whose instruction the policy takes; the others are left out, loudly."""
+        bad = ev.unpromptable(get_policy(ckpt), suite, names)
+        for t, why in bad.items():
+            say(f"  SKIPPED {suite}/{t}: {why}")
+            meta.setdefault("skipped", {})[f"{ckpt}|{suite}/{t}"] = why
+        return [t for t in names if t not in bad]
+
     def stage(name, ckpt, units, key):
         """Run the units of one stage not in the log yet, under what is left of --budget[key]."""
+        if not units:
+            return True
         sig = {"per_cell": units[0].per_cell, "seed0": units[0].seed, "tasks": sorted({u.suite + "/" + u.task for u in units}),
                "cells": sorted({c.label for u in units for c in u.cells}), "max_steps": a.max_steps,
                "backend": a.backend, "rounds": max(u.round for u in units) + 1}
@@ -225,8 +263,7 @@ def main(argv=None):
             say(f"  budget of {key} spent: {len(units) - done} batches left (rerun to resume)")
             return False
         t0 = time.monotonic()
-        pol = loaded[ckpt] if ckpt in loaded else loaded.setdefault(ckpt, policies[ckpt]())
-        r = ev.run_units(pol, units, log, backend=a.backend, max_steps=a.max_steps or None, budget_s=left,
+        r = ev.run_units(get_policy(ckpt), units, log, backend=a.backend, max_steps=a.max_steps or None, budget_s=left,
                          deadline=deadline, say=say)
         spent[key] += time.monotonic() - t0
         return r["left"] == 0
@@ -239,9 +276,10 @@ def main(argv=None):
     if "iii" in a.tables:
         ok = True
         for suite in (OOD if "iv" in a.tables else ("in_distribution",) + OOD):
-            n = len(ev.suite_task_names(suite, tasks))
-            units = ev.plan("iii", final, suite, tasks, mk(["adahorizon"]),
-                            _per_task(a.iii_episodes_per_task, a.iii_min, n), a.num_envs, seed0, True)
+            names = promptable(final, suite, ev.suite_task_names(suite, tasks))
+            units = ev.plan("iii", final, suite, names, mk(["adahorizon"]),
+                            _per_task(a.iii_episodes_per_task, a.iii_min, len(names)), a.num_envs, seed0,
+                            True) if names else []
             ok = stage("iii", final, units, "iii") and ok
         complete["iii"] = ok
     if "thresholds" in a.tables:
@@ -267,19 +305,19 @@ def main(argv=None):
             ok = stage("iv", f"step_{s}", units, "quality") and ok
         complete["quality"] = ok
     seconds = time.monotonic() - t_start
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    cpu_s = ru.ru_utime + ru.ru_stime  # this process's CPU time: on a shared box, wall time is others' too
     n_new = sum(len(v) for v in log.done.values()) - n_before
-    meta["runs"].append({"date": datetime.datetime.now().isoformat(timespec="seconds"), "command": " ".join(sys.argv),
-                         "card": card, "host": py_platform.node(), "cpus": os.cpu_count(), "jax": jax.__version__,
-                         "checkpoint": a.checkpoint, "policy": a.policy, "backend": a.backend, "batching": a.batching,
-                         "seed0": seed0, "val_seed0": val0, "tasks": ind, "seconds": round(seconds, 1),
-                         "episodes_run": n_new, "complete": complete})
-    meta["final"] = final
+    this_run.update(seconds=round(seconds, 1), cpu_s=round(cpu_s, 1), episodes_run=n_new, complete=complete)
     _write_json(meta_path, meta)
     rep = report(a, meta)
-    rec = {k: meta["runs"][-1][k] for k in ("date", "command", "card", "host", "cpus", "jax", "seconds", "episodes_run",
+    rec = {k: meta["runs"][-1][k] for k in ("date", "command", "card", "host", "cpus", "jax", "seconds", "cpu_s", "episodes_run",
                                             "complete")}
     rec.update(out=os.path.abspath(a.out), episodes_per_s=round(n_new / max(seconds, 1e-9), 3))
-    say(f"ran {n_new} episodes in {seconds:.0f} s ({rec['episodes_per_s']} episodes/s); complete: {complete}")
+    say(f"ran {n_new} episodes in {seconds:.0f} s wall, {cpu_s:.0f} s CPU ({rec['episodes_per_s']} episodes/s); "
+        f"complete: {complete}")
     if not a.no_write:
         path = os.path.join(ROOT, "benchmarks", "results", f"evidence_{a.platform}.json")
         hist = json.load(open(path)) if os.path.exists(path) else []
@@ -298,9 +336,13 @@ def report(a, meta):
         info = {"checkpoint": last.get("checkpoint") or last.get("policy"), "evaluation seeds": f"{last['seed0']} + round",
                 "Calibrator seeds (validation)": f"{last['val_seed0']} + round", "tasks": ", ".join(last["tasks"]),
                 "backend / batching": f"{last['backend']} / {last['batching']}",
-                "runs": "; ".join(f"{r['date']} {r['card']} {r['seconds']} s" for r in runs),
+                "runs": "; ".join(f"{r['date']} {r['card']} " + (
+                    f"{r['seconds']} s wall, {r.get('cpu_s')} s CPU, {r['episodes_run']} episodes"
+                    if r.get("seconds") is not None else "(did not finish)") for r in runs),
                 "Calibrator's pick (threshold, replan; min_actions 4)": meta.get("calibrated", "not run")
                 if meta.get("calibrated", "not run") is not None else "none (no validation episode succeeded)",
+                "tasks left out (the policy cannot take their instruction)":
+                    "; ".join(f"{k}: {v}" for k, v in meta.get("skipped", {}).items()) or "none",
                 "episodes in the log": len(recs)}
     out = evidence_report.make_report(recs, a.out, meta.get("final"), info)
     summary = {k: v for k, v in out.items() if k != "markdown"}

@@ -105,16 +105,33 @@ def plan(stage: str, checkpoint: str, suite: str, task_names: Sequence[str] | No
 
 
 def suite_task_names(suite: str, task_names: Sequence[str] | None) -> list[str]:
-    """The tasks of `suite` among `task_names` (None: all). The OOD-task suite shares no name with
-    the trained suite, so it always runs whole; the other suites are the trained tasks in new
-    conditions and keep the same subset."""
-    all_names = [t.name for t in sim_tasks.suite(rollout.resolve_suite(suite))]
-    if not task_names or rollout.resolve_suite(suite) == "ood_tasks":
+    """The tasks of `suite` among `task_names` (None: all), in the suite's order. The OOD-task
+    suite shares no name with the trained suite: given none of its own names, it runs whole; the
+    other suites are the trained tasks in new conditions and keep the same subset."""
+    sim_suite = rollout.resolve_suite(suite)
+    all_names = [t.name for t in sim_tasks.suite(sim_suite)]
+    if not task_names:
+        return all_names
+    inter = [n for n in all_names if n in task_names]
+    if not inter and sim_suite == "ood_tasks":
         return all_names
     unknown = [n for n in task_names if n not in all_names]
     if unknown:
         raise ValueError(f"tasks {unknown} are not in suite {suite!r}: use names of {all_names}")
-    return [n for n in all_names if n in task_names]
+    return inter
+
+
+def unpromptable(policy, suite: str, task_names: Sequence[str]) -> dict[str, str]:
+    """{task: why} of the tasks whose instruction the policy cannot take (policy.bind raises,
+    e.g. a prompt longer than the model's max_tokens): a run skips them and the report says so."""
+    out = {}
+    for name in task_names:
+        _, _, task = _task(suite, name, None)
+        try:
+            policy.bind([task.instruction])
+        except ValueError as e:
+            out[name] = str(e)
+    return out
 
 
 def _task(suite: str, name: str, max_steps: int | None):
@@ -268,26 +285,29 @@ def run_units(policy, units: Sequence[Unit], log: EpisodeLog, *, backend: str = 
               deadline: float | None = None, say: Callable[[str], None] = print) -> dict:
     """Run the units not yet in `log`, in order, appending each as it completes. A unit starts only
     while its stage budget (`budget_s` from now) and the absolute `deadline` (time.monotonic())
-    leave room for the slowest unit seen so far. Returns {"run", "skipped", "left", "seconds"}."""
+    leave room for the slowest unit seen so far (of those whose program was compiled already, if any). Returns {"run", "skipped", "left", "seconds"}."""
     t0 = time.monotonic()
     todo = [u for u in units if u.uid not in log.done]
-    slowest, ran = 0.0, 0
+    slowest = {True: 0.0, False: 0.0}  # the slowest batch whose layout was compiled already / was not
+    ran = 0
     warm: set = set()
     for i, u in enumerate(todo):
         now = time.monotonic()
-        if (budget_s is not None and now - t0 + slowest > budget_s) or (deadline is not None and now + slowest > deadline):
+        est = slowest[True] or slowest[False]
+        if (budget_s is not None and now - t0 + est > budget_s) or (deadline is not None and now + est > deadline):
             say(f"  budget reached: {len(todo) - i} of {len(units)} units of this stage left (rerun to resume)")
             return {"run": ran, "skipped": len(units) - len(todo), "left": len(todo) - i, "seconds": now - t0}
         t_u = time.monotonic()
         recs = run_unit(policy, u, backend, max_steps)
         layout = (u.stage == "calibrate", tuple(c.label for c in u.cells), u.per_cell,
                   u.task if backend == "mjx" else None)
+        is_warm = layout in warm
         for r in recs:  # the first batch of a layout in a process includes its compile
-            r["warm"] = layout in warm
+            r["warm"] = is_warm
         warm.add(layout)
         log.append(u, recs)
         dt = time.monotonic() - t_u
-        slowest, ran = max(slowest, dt), ran + 1
+        slowest[is_warm], ran = max(slowest[is_warm], dt), ran + 1
         ok = sum(r["success"] for r in recs)
         say(f"  [{u.stage} {u.checkpoint}] {u.suite}/{u.task} round {u.round} (seed {u.seed}): "
             f"{ok}/{len(recs)} successes, {dt:.1f} s")

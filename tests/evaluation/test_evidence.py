@@ -230,3 +230,33 @@ def test_script_end_to_end_on_a_random_checkpoint(tmp_path):
     assert len(ev.read_records(out)) == 2
     with pytest.raises(SystemExit, match="other settings"):
         script.main([x if x != "3" else "4" for x in argv])  # another --max_steps in the same folder
+
+
+@pytest.mark.slow
+def test_kill_9_mid_run_then_the_same_command_completes(tmp_path):
+    """A real kill -9 of the script while it appends, then the same command: every batch once."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    out = str(tmp_path / "ev")
+    cmd = [sys.executable, os.path.join(root, "benchmarks", "evidence.py"), "--policy", "zero", "--tables", "iv",
+           "--tasks", "open_drawer,close_drawer", "--max_steps", "2", "--episodes_per_task", "6", "--num_envs", "1",
+           "--out", out, "--no-write"]
+    env = dict(os.environ, PYTHONPATH=root, JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    path = os.path.join(out, "episodes.jsonl")
+    deadline = time.monotonic() + 600
+    while time.monotonic() < deadline and (not os.path.exists(path) or os.path.getsize(path) < 20_000):
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_killed = len(ev.read_records(out))
+    assert 0 < n_killed < 72, n_killed  # 6 cells x 2 tasks x 6 episodes; killed part way
+    subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    recs = ev.read_records(out)
+    ids = [(r["unit"], r["cell"], r["episode"]) for r in recs]
+    assert len(ids) == 72 and len(set(ids)) == 72
+    assert len(open(path).read().splitlines()) == 72  # the file holds each episode once
