@@ -48,7 +48,8 @@ def _floats(s):
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", help="RUN_DIR[:STEP], the policy of Tables IV / III / thresholds (default step: latest)")
+    p.add_argument("--checkpoint", help="RUN_DIR[:STEP]: the policy of Tables IV / III / thresholds "
+                                        "(default step: the latest)")
     p.add_argument("--policy", choices=["vla", "zero", "expert"], default="vla",
                    help="vla: --checkpoint; zero / expert: the test policies (harness checks, no checkpoint)")
     p.add_argument("--platform", choices=["cpu", "gpu"], default="cpu")
@@ -59,7 +60,7 @@ def parse_args(argv=None):
                    help="Table IV: all cells in one batch (one compile) or one batch per cell (wall time "
                         "per cell); default per_cell on cpu, shared on gpu")
     p.add_argument("--tables", default="iv,iii,thresholds,quality")
-    p.add_argument("--ensemblers", default=",".join(("cont", "ar", "adahorizon", "act_temporal", "cogact", "hybridvla")),
+    p.add_argument("--ensemblers", default="cont,ar,adahorizon,act_temporal,cogact,hybridvla",
                    help="Table IV's cells (default: the six of the paper; AdaHorizon is the reference)")
     p.add_argument("--tasks", default=None, help="comma-separated task names (default: the run's trained tasks)")
     p.add_argument("--episodes_per_task", type=int, default=None,
@@ -148,8 +149,8 @@ def _write_json(path, obj):
 
 def _check_plan(meta, key, sig):
     old = meta.setdefault("plans", {}).get(key)
-    if old is not None and {k: v for k, v in old.items() if k != "rounds"} != {k: v for k, v in sig.items() if k != "rounds"}:
-        diff = {k: (old.get(k), sig.get(k)) for k in sig if k != "rounds" and old.get(k) != sig.get(k)}
+    diff = {k: (old.get(k), v) for k, v in sig.items() if k != "rounds" and old.get(k) != v} if old else {}
+    if diff:
         raise SystemExit(f"{key}: this --out was started with other settings {diff} (was, now); rerun with the "
                          f"same flags to resume (more episodes are fine), or use a new --out")
     meta["plans"][key] = sig
@@ -177,7 +178,6 @@ def main(argv=None):
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     from evla_jax.evaluation import evidence as ev
     from evla_jax.evaluation import policy as P
-    from evla_jax.sim import tasks as sim_tasks
     from evla_jax.training import pipeline
 
     dev = jax.devices()[0]
@@ -220,7 +220,8 @@ def main(argv=None):
     mk = lambda e: ev.sweep.make_cells(list(e))  # noqa: E731
     n_before = sum(len(v) for v in log.done.values())
     # this run's entry, written now and completed at the end (a killed run stays "complete": null)
-    this_run = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "command": " ".join(sys.argv),
+    command = " ".join(["benchmarks/evidence.py"] + list(sys.argv[1:] if argv is None else argv))
+    this_run = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "command": command,
                 "card": card, "host": py_platform.node(), "cpus": os.cpu_count(), "jax": jax.__version__,
                 "checkpoint": a.checkpoint, "policy": a.policy, "backend": a.backend, "batching": a.batching,
                 "seed0": seed0, "val_seed0": val0, "tasks": ind, "seconds": None, "cpu_s": None,
@@ -248,7 +249,8 @@ def main(argv=None):
         """Run the units of one stage not in the log yet, under what is left of --budget[key]."""
         if not units:
             return True
-        sig = {"per_cell": units[0].per_cell, "seed0": units[0].seed, "tasks": sorted({u.suite + "/" + u.task for u in units}),
+        sig = {"per_cell": units[0].per_cell, "seed0": units[0].seed,
+               "tasks": sorted({u.suite + "/" + u.task for u in units}),
                "cells": sorted({c.label for u in units for c in u.cells}), "max_steps": a.max_steps,
                "backend": a.backend, "rounds": max(u.round for u in units) + 1}
         _check_plan(meta, f"{name}|{ckpt}|{units[0].suite}", sig)
@@ -313,8 +315,8 @@ def main(argv=None):
     this_run.update(seconds=round(seconds, 1), cpu_s=round(cpu_s, 1), episodes_run=n_new, complete=complete)
     _write_json(meta_path, meta)
     rep = report(a, meta)
-    rec = {k: meta["runs"][-1][k] for k in ("date", "command", "card", "host", "cpus", "jax", "seconds", "cpu_s", "episodes_run",
-                                            "complete")}
+    keep = ("date", "command", "card", "host", "cpus", "jax", "seconds", "cpu_s", "episodes_run", "complete")
+    rec = {k: this_run[k] for k in keep}
     rec.update(out=os.path.abspath(a.out), episodes_per_s=round(n_new / max(seconds, 1e-9), 3))
     say(f"ran {n_new} episodes in {seconds:.0f} s wall, {cpu_s:.0f} s CPU ({rec['episodes_per_s']} episodes/s); "
         f"complete: {complete}")
@@ -333,7 +335,8 @@ def report(a, meta):
     info = {}
     if runs:
         last = runs[-1]
-        info = {"checkpoint": last.get("checkpoint") or last.get("policy"), "evaluation seeds": f"{last['seed0']} + round",
+        info = {"checkpoint": last.get("checkpoint") or last.get("policy"),
+                "evaluation seeds": f"{last['seed0']} + round",
                 "Calibrator seeds (validation)": f"{last['val_seed0']} + round", "tasks": ", ".join(last["tasks"]),
                 "backend / batching": f"{last['backend']} / {last['batching']}",
                 "runs": "; ".join(f"{r['date']} {r['card']} " + (

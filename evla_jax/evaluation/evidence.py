@@ -52,7 +52,8 @@ class Unit:
     @property
     def uid(self) -> str:
         cells = "+".join(c.label for c in self.cells)
-        return f"{self.stage}|{self.checkpoint}|{self.suite}|{self.task}|r{self.round}|s{self.seed}|n{self.per_cell}|{cells}"
+        return (f"{self.stage}|{self.checkpoint}|{self.suite}|{self.task}|r{self.round}|s{self.seed}|"
+                f"n{self.per_cell}|{cells}")
 
     @property
     def size(self) -> int:
@@ -285,7 +286,8 @@ def run_units(policy, units: Sequence[Unit], log: EpisodeLog, *, backend: str = 
               deadline: float | None = None, say: Callable[[str], None] = print) -> dict:
     """Run the units not yet in `log`, in order, appending each as it completes. A unit starts only
     while its stage budget (`budget_s` from now) and the absolute `deadline` (time.monotonic())
-    leave room for the slowest unit seen so far (of those whose program was compiled already, if any). Returns {"run", "skipped", "left", "seconds"}."""
+    leave room for the slowest unit seen so far (of those whose program was compiled already, if
+    any). Returns {"run", "skipped", "left", "seconds"}."""
     t0 = time.monotonic()
     todo = [u for u in units if u.uid not in log.done]
     slowest = {True: 0.0, False: 0.0}  # the slowest batch whose layout was compiled already / was not

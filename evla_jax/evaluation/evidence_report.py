@@ -116,7 +116,8 @@ def table_iv(records: Sequence[dict], checkpoint: str) -> tuple[str, dict]:
         s = cell_stats([r for r in recs if r["cell"] == c])
         pt = None if c == REF else paired(recs, REF, c)
         data[c] = dict(s, paired=pt, paper=PAPER_IV[c])
-        test = "(reference)" if pt is None else f"{_p(pt['p'])} ({pt['a_only']} / {pt['b_only']} of {pt['pairs']} pairs)"
+        test = "(reference)" if pt is None else \
+            f"{_p(pt['p'])} ({pt['a_only']} / {pt['b_only']} of {pt['pairs']} pairs)"
         rows.append(f"| {PAPER_IV_NAMES[c]} | {_pct(s)} | {s['episodes']} | {test} | {s['calls_per_episode']:.1f} | "
                     f"{s['actions_per_call']:.2f} | {s['wall_s_per_episode']:.2f} | {PAPER_IV[c]:.1f} |")
     return "\n".join(rows), data
@@ -233,7 +234,8 @@ def table_quality(records: Sequence[dict]) -> tuple[str, dict]:
     ck = [c for c in checkpoints(records) if any(r["stage"] == "iv" and r["checkpoint"] == c for r in records)]
     data = {c: table_iv(records, c)[1] for c in ck}
     cells = [c for c in PAPER_IV if any(c in d for d in data.values())]
-    rows = ["| checkpoint | " + " | ".join(PAPER_IV_NAMES[c] for c in cells) + " | AdaHorizon − best baseline (pp), p |",
+    names = " | ".join(PAPER_IV_NAMES[c] for c in cells)
+    rows = [f"| checkpoint | {names} | AdaHorizon − best baseline (pp), p |",
             "|---" * (len(cells) + 2) + "|"]
     for c, d in data.items():
         cols = [f"{_pct(d[x])} (n={d[x]['episodes']})" if x in d else "-" for x in cells]

@@ -92,7 +92,10 @@ def test_resume_after_a_torn_log_redoes_only_unfinished_batches(tmp_path):
     units = ev.plan("iv", "zero", "in_distribution", [TASK, "close_drawer"], cells, episodes_per_task=4,
                     num_envs=4, seed0=5, shared=True)  # the pairing test's layout: compiled once
     assert len(units) == 4 and all(u.size == 4 for u in units)
-    run = lambda log: ev.run_units(P.ZeroPolicy(), units, log, backend="cpu", max_steps=2, say=lambda s: None)  # noqa: E731
+
+    def run(log):
+        return ev.run_units(P.ZeroPolicy(), units, log, backend="cpu", max_steps=2, say=lambda s: None)
+
     first = ev.EpisodeLog(str(tmp_path))
     assert run(first)["run"] == 4
     path = first.path
@@ -170,7 +173,8 @@ def test_report_numbers_from_a_hand_made_log(tmp_path):
     assert iv["ar"]["wall_s_per_episode"] == 0.75 and iv["ar"]["actions_per_call"] == 8.0
     md = got["markdown"]
     assert "| AdaHorizon | 80.0 [49.0, 94.3] | 10 | (reference) | 6.0 | 7.00 | 0.25 | 96.8 |" in md
-    assert "| AR (whole discrete chunk) | 50.0 [23.7, 76.3] | 10 | 0.375 (4 / 1 of 10 pairs) | 5.0 | 8.00 | 0.75 | 96.4 |" in md
+    assert ("| AR (whole discrete chunk) | 50.0 [23.7, 76.3] | 10 | 0.375 (4 / 1 of 10 pairs) | 5.0 | 8.00 | 0.75 "
+            "| 96.4 |") in md
     # Table III: in-distribution from Table IV's AdaHorizon cell, OOD from stage iii
     assert got["iii"]["in_distribution"]["episodes"] == 10 and got["iii"]["ood_tasks"]["rate"] == 0.5
     assert "| ood_tasks | 50.0 [15.0, 85.0] | 4 | -30.0 | 90.0 | -10.0 |" in md
