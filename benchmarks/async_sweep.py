@@ -43,7 +43,7 @@ def parse_args(argv=None):
                    help="without --checkpoint: the debug VLA with random weights, or the expert's replay")
     p.add_argument("--size", default="debug", help="model size of --policy random")
     p.add_argument("--suite", default="in_distribution")
-    p.add_argument("--tasks", nargs="+", default=None, help="task names (default: every task of the suite)")
+    p.add_argument("--tasks", nargs="+", default=None, help="task names (default: the run's trained tasks, else every task of the suite)")
     p.add_argument("--latencies_ms", type=float, nargs="+", default=[0, 50, 100, 200, 400])
     p.add_argument("--hz", type=float, default=10.0, help="the control rate the ticks are counted at")
     p.add_argument("--episodes", type=int, default=108, help="per cell, over all tasks (>= 100 for the issue)")
@@ -99,8 +99,10 @@ def run(a, policy):
     from evla_jax.evaluation import control, rollout
     from evla_jax.sim import tasks as sim_tasks
 
+    cfg = getattr(policy, "run_config", None) or {}
+    if a.tasks is None and (cfg.get("collect") or {}).get("tasks"):  # the tasks the run trained on
+        a.tasks = [t for t in str(cfg["collect"]["tasks"]).split(",") if t]
     if a.seed is None:
-        cfg = getattr(policy, "run_config", None) or {}
         ev = cfg.get("eval") or {}
         a.seed = int(ev["seed"]) if ev.get("seed") is not None else int(cfg.get("seed", 7)) + 200_000
     sim_suite = rollout.resolve_suite(a.suite)
