@@ -46,6 +46,8 @@ _EPISODES = flags.DEFINE_integer("episodes_per_task", None, "Episodes per task, 
 _NUM_ENVS = flags.DEFINE_integer("num_envs", None, "Environments per batch.")
 _BACKEND = flags.DEFINE_enum("backend", "auto", ["auto", "cpu", "mjx"], "Rollout path.")
 _RENDER = flags.DEFINE_integer("render_size", 0, "Camera image size (0: the policy's image size).")
+_LAYOUT = flags.DEFINE_enum("serving_layout", "auto", ["auto", "fused", "int8", "int4", "fp8", "as_trained"],
+                            "The policy's serving layout (auto: what export.py serves, evla_jax/serving.py).")
 _MAX_STEPS = flags.DEFINE_integer("max_steps", 0, "Cap every task's episode length (0: the task's).")
 _VIDEOS = flags.DEFINE_integer("videos", 2, "Sample episodes per cell saved as gifs (first task).")
 _OUT = flags.DEFINE_string("out", None, "Folder for run folders (default <workdir>/eval).")
@@ -117,7 +119,8 @@ def main(argv):
     if _POLICY.value == "vla":
         if not ckpt:
             raise app.UsageError("--checkpoint=DIR (or --config with a workdir) is required for --policy=vla")
-        policy = P.load_policy(ckpt, step=_STEP.value, render_size=_RENDER.value or None)
+        policy = P.load_policy(ckpt, step=_STEP.value, render_size=_RENDER.value or None,
+                               serving_layout=_LAYOUT.value)
     else:
         policy = P.ExpertPolicy() if _POLICY.value == "expert" else P.ZeroPolicy()
     suites = _SUITES.value or ev.get("suite", "in_distribution")

@@ -32,21 +32,61 @@ def _scale_rule(path: tuple, shape: tuple):
     return 0.0, 0.5  # embed_tokens, pos_embed, cls/reg tokens
 
 
+# Quantized layouts drawn directly (models/quant.py, benchmarks that never build the bf16 model):
+# qweight ~ round(N(0, q_std)) clipped to the format, w_scale = 1 / (sqrt(fan_in) * q_std), so
+# that the dequantized weight has the kernels' std 1/sqrt(fan_in).
+_Q_STD = {"int8": (40.0, 127.0), "int4": (2.3, 7.0), "float8_e4m3fn": (100.0, 448.0)}
+
+
+def _q_kind(dtype) -> str:
+    name = jnp.dtype(dtype).name
+    if name not in _Q_STD:
+        raise ValueError(f"no random rule for quantized weights of dtype {name}")
+    return name
+
+
 def random_state(cfg, seed: int):
     """(graphdef, state) with random values: drawn on the host for small models (no compiles), on
-    the device for large ones (one small jitted draw per distinct shape; 7B never visits the host)."""
+    the device for large ones (one small jitted draw per distinct shape; 7B never visits the host).
+    Quantized serving layouts (cfg.weight_quant) are drawn directly in their own dtypes."""
     abstract = nnx.eval_shape(lambda: cfg.create(jax.random.key(0)))
     graphdef, astate = nnx.split(abstract)
     leaves = list(nnx.to_flat_state(astate))
+    qshape = {p[:-1]: v.get_value().shape for p, v in leaves if p[-1] == "qweight"}
+    qdtype = {p[:-1]: v.get_value().dtype for p, v in leaves if p[-1] == "qweight"}
     n_params = sum(int(np.prod(v.get_value().shape)) for _, v in leaves)
     host = n_params < 200e6
     g = np.random.default_rng(seed)
     key = jax.random.key(seed, impl="unsafe_rbg")  # XLA's RngBitGenerator: cheap to compile
     draw = jax.jit(lambda k, m, s, shape, dtype: (m + s * jax.random.normal(k, shape, jnp.float32)).astype(dtype),
                    static_argnums=(3, 4))
+
+    def _q(x, qmax, dtype):  # x float32 -> the quantized format (integers rounded)
+        x = jnp.clip(x, -qmax, qmax)
+        if jnp.issubdtype(dtype, jnp.integer):
+            return jnp.round(x).astype(jnp.int8).astype(dtype)
+        return x.astype(dtype)
+
+    qdraw_dev = jax.jit(lambda k, s, qmax, shape, dtype: _q(s * jax.random.normal(k, shape, jnp.float32), qmax, dtype),
+                        static_argnums=(3, 4))
+
+    def qdraw(k, shape, dtype):
+        s, qmax = _Q_STD[_q_kind(dtype)]
+        if host:
+            return _q(jnp.asarray(s * g.standard_normal(shape, dtype=np.float32)), qmax, dtype)
+        return qdraw_dev(k, s, qmax, shape, dtype)
+
     flat = {}
     for i, (p, v) in enumerate(leaves):
         sds = v.get_value()
+        if p[-1] == "qweight":
+            flat[p] = v.replace(qdraw(jax.random.fold_in(key, i), tuple(sds.shape), sds.dtype))
+            continue
+        if p[-1] == "w_scale":
+            s_q = _Q_STD[_q_kind(qdtype[p[:-1]])][0]
+            value = 1.0 / (np.sqrt(qshape[p[:-1]][-1]) * s_q)
+            flat[p] = v.replace(jnp.full(sds.shape, value, sds.dtype))
+            continue
         m, s = _scale_rule(p, sds.shape)
         if host:
             x = jax.device_put((m + s * g.standard_normal(sds.shape, dtype=np.float32)).astype(sds.dtype))

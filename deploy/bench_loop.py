@@ -2,6 +2,7 @@
 
     python deploy/bench_loop.py --size=small                 # this CPU: export, then both loops
     python deploy/bench_loop.py --size=7b --arms=dry         # on the GPU machine
+    python deploy/bench_loop.py --size=7b --serving-layout=int8   # the 24 GB card's layout
 
 It exports a model of `--size` with random weights (the same artifact a checkpoint gives: cpu and
 cuda, symbolic batch, AdaHorizon inside), loads it as run_arm.py does, and runs the loop
@@ -32,7 +33,7 @@ if __package__ in (None, ""):
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def random_export(size: str, out: str, seed: int = 0) -> float:
+def random_export(size: str, out: str, seed: int = 0, serving_layout: str = "auto") -> float:
     import jax
     import jax.numpy as jnp
     from flax import nnx
@@ -53,7 +54,7 @@ def random_export(size: str, out: str, seed: int = 0) -> float:
                                            "mask": [True] * 6 + [False]},
                                 "proprio": {"q01": [-1.0] * 8, "q99": [1.0] * 8}}}
     t0 = time.perf_counter()
-    export_policy(graphdef, state, cfg, stats, None, out, overwrite=True)
+    export_policy(graphdef, state, cfg, stats, None, out, overwrite=True, serving_layout=serving_layout)
     return time.perf_counter() - t0
 
 
@@ -92,13 +93,16 @@ def main(argv=None) -> int:
     p.add_argument("--arms", default="sim,dry")
     p.add_argument("--ik", default="ikpy,jax")
     p.add_argument("--export", default=None, help="reuse an exported folder instead of exporting")
+    p.add_argument("--serving-layout", default="auto",
+                   choices=("auto", "fused", "int8", "int4", "fp8", "as_trained"),
+                   help="the exported layout (evla_jax/export.py; auto: the measured rule)")
     a = p.parse_args(argv)
     import jax
 
     from deploy.policy import LocalPolicy
 
     out = a.export or os.path.join(tempfile.mkdtemp(), f"bench_{a.size}")
-    export_s = random_export(a.size, out) if a.export is None else 0.0
+    export_s = random_export(a.size, out, serving_layout=a.serving_layout) if a.export is None else 0.0
     t0 = time.perf_counter()
     policy = LocalPolicy(out)
     policy.infer(np.zeros((policy.input_size,) * 2 + (3,), np.uint8), "warm up", None)
@@ -119,6 +123,7 @@ def main(argv=None) -> int:
              "cpus": os.cpu_count(), "jax": jax.__version__,
              "date": datetime.datetime.now().isoformat(timespec="seconds"),
              "command": "deploy/bench_loop.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+             "serving_layout": policy.exported.manifest["model"].get("serving_layout"),
              "export_s": export_s, "load_first_call_s": load_s, "rows": rows}
     runs = []
     if os.path.isfile(path):

@@ -30,7 +30,9 @@ class LocalPolicy:
         self.input_size = self.exported.input_size
         self.action_mode = self.exported.action_mode
         self.chunk_len = self.exported.chunk_len
-        self.name = f"export {directory} ({self.exported.manifest['model']['name']}, {self.exported.ensembler})"
+        m = self.exported.manifest["model"]
+        layout = m.get("serving_layout", "fused")  # what the export serves (evla_jax/export.py)
+        self.name = f"export {directory} ({m['name']}, {layout}, {self.exported.ensembler})"
 
     def reset(self, new_task: bool = False):
         self.session.reset(new_task)

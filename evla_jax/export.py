@@ -24,6 +24,17 @@ Calling convention of policy_step (what evla_jax/export_runtime.py does):
            cont / disc "b K D" (unnormalized chunks of both heads), confidence "b K D"
 All actions are in the dataset's units (unnormalized); the gripper is 1 = open .. 0 = closed.
 
+Serving layout (--serving-layout, default "auto"): the weights and program of the layout the
+artifact serves (models/inference.py: fused = LoRA merged, layers unrolled, q|k|v and gate|up fused,
+bf16; int8 / int4 = fused + weight-only int8 / int4 decoder GEMMs; fp8 = fused + e4m3 decoder GEMMs;
+as_trained = the training layout). "auto" applies evla_jax/serving.py's rule: the fastest layout of
+the measured table (benchmarks/results/serving_layouts.json, or --serving-table) whose accuracy
+against PyTorch bf16 meets the bar (KL over bins <= 1e-3, discrete ids equal, continuous rel. error
+<= 3e-2), for this model size; with no table, or no row for the size, or none within the bar:
+"fused". The manifest records the layout, the rule and the row it came from (model.serving_layout,
+model.serving_choice). int4 and fp8 weights are stored encoded in params.safetensors (it has no such
+dtypes; export_runtime.decode_param restores them, manifest params.encoding names them).
+
 `export_policy(...)` is the core the CLI wraps; tests call it with a model built in the test.
 Loading needs jax only (export_runtime.py); this file imports the model and, for --checkpoint,
 training.checkpoints.restore_policy (weights only: no optimizer, nothing else from training).
@@ -49,7 +60,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp
 import numpy as np
 
-from evla_jax import atomic
+from evla_jax import atomic, serving
 
 FORMAT_VERSION = 1
 STEP_FILE = "policy_step.jaxexport"
@@ -108,33 +119,42 @@ def _flatten_params(params) -> tuple[list[str], list, Any]:
     return names, [leaf for _, leaf in flat], treedef
 
 
-SERVING_LAYOUTS = ("fused", "as_trained")
+SERVING_LAYOUTS = ("auto",) + serving.EXPORTABLE
+
+
+def _existing_layout(cfg) -> str | None:
+    """The serving layout a config already is (None: a training layout)."""
+    if cfg.weight_quant:
+        return cfg.weight_quant
+    return "fused" if cfg.fused_projections else None
 
 
 def build_policy_fns(graphdef, params, model_config, entry: dict, ensembler, input_image_size: int,
                      center_crop_scale: float, serving_layout: str = "fused"):
-    """(step, init, names, leaves): the two functions that get exported, and the weights.
+    """(step, init, names, leaves, cfg): the two functions that get exported, the weights, and the
+    model config of the layout they serve.
 
-    serving_layout "fused": LoRA merged, decoder layers unrolled, q|k|v and gate|up fused
-    (models/inference.py; the same function, 1.7x faster at 7B on an H100, benchmarks/RESULTS.md);
-    "as_trained": the training layout unchanged."""
+    serving_layout: one of serving.EXPORTABLE (not "auto": export_policy resolves it), applied with
+    models/inference.py:to_serving_layout; a model already in an inference layout is kept as is."""
     from flax import nnx
 
     from evla_jax.actions.ensemblers import ChunkPrediction
     from evla_jax.actions.normalize import default_mask, normalize, unnormalize
     from evla_jax.data import augment
-    from evla_jax.models import vla
+    from evla_jax.models import inference, vla
     from evla_jax.types import Observation
 
-    if serving_layout not in SERVING_LAYOUTS:
+    if serving_layout not in serving.EXPORTABLE:
         raise ValueError(f"serving_layout={serving_layout!r}; use one of {SERVING_LAYOUTS}")
     if isinstance(params, (tuple, list)):  # (trainable, frozen) of a 3-way split: re-split 2-way
         graphdef, params = nnx.split(nnx.merge(graphdef, *params))
     cfg = model_config
-    if serving_layout == "fused" and not (cfg.fused_projections or cfg.weight_quant):
-        from evla_jax.models.inference import prepare_inference
-
-        _, graphdef, params = prepare_inference(cfg, params, unroll=True, fuse=True)
+    have = _existing_layout(cfg)
+    if have is not None and have != serving_layout:
+        raise ValueError(f"the model is already in the {have!r} serving layout; export it with "
+                         f"serving_layout={have!r} or pass its trained-layout state")
+    if have is None and serving_layout != "as_trained":
+        cfg, graphdef, params = inference.to_serving_layout(cfg, params, serving_layout)
     names, leaves, treedef = _flatten_params(params)
     a_q01, a_q99, a_mask = _stat_arrays(entry, "action", cfg.action_dim, default_mask(cfg.action_dim))
     if cfg.use_proprio:
@@ -172,7 +192,7 @@ def build_policy_fns(graphdef, params, model_config, entry: dict, ensembler, inp
     def init(query):
         return jax.tree_util.tree_leaves(ensembler.init(query.shape[0]))
 
-    return step, init, names, leaves
+    return step, init, names, leaves, cfg
 
 
 def input_specs(model_config, input_image_size: int, batch) -> dict:
@@ -220,7 +240,7 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
                   dataset: Optional[str] = None, action_mode: Optional[str] = None,
                   input_image_size: Optional[int] = None, center_crop_scale: float = 0.9,
                   platforms=PLATFORMS, overwrite: bool = False, source: Optional[dict] = None,
-                  serving_layout: str = "fused") -> str:
+                  serving_layout: str = "auto", serving_table: Optional[str] = None) -> str:
     """Write the portable policy folder `out_dir`; returns its path.
 
     params: the model's nnx.State (or (trainable, frozen) of a 3-way split with `graphdef`).
@@ -229,8 +249,8 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
     input_image_size: the side of the square frames the artifact takes (default: the model's
     image size); frames are resized to the model's size as the data loader does, then
     center-cropped to `center_crop_scale` of the area (1.0: no crop), as evaluation does.
-    serving_layout: "fused" (default: LoRA merged, layers unrolled, projections fused; the same
-    function, faster) or "as_trained" (see build_policy_fns).
+    serving_layout: "auto" (default: the rule in the module docstring, reading `serving_table`
+    or serving.default_table_path()), or one of serving.EXPORTABLE.
     """
     from jax import export as jexport
     from safetensors.numpy import save_file
@@ -257,8 +277,12 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
     ens = get_ensembler(ensembler, chunk_len=model_config.chunk_len, action_dim=model_config.action_dim,
                         **ens_cfg)
     S = int(input_image_size or model_config.image_size)
-    step, init, names, leaves = build_policy_fns(graphdef, params, model_config, entry, ens, S,
-                                                 center_crop_scale, serving_layout)
+    if serving_layout == "auto" and _existing_layout(model_config):
+        layout, why = _existing_layout(model_config), {"rule": "the model was already in this layout"}
+    else:
+        layout, why = serving.resolve(serving_layout, model_config.name, serving_table)
+    step, init, names, leaves, serve_cfg = build_policy_fns(graphdef, params, model_config, entry, ens, S,
+                                                            center_crop_scale, layout)
 
     (b,) = jexport.symbolic_shape("b")
     p_spec = [jax.ShapeDtypeStruct(np.shape(x), x.dtype) for x in leaves]
@@ -278,7 +302,15 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
             f.write(step_exp.serialize())
         with open(os.path.join(tmp, INIT_FILE), "wb") as f:
             f.write(init_exp.serialize())
-        save_file({n: np.asarray(x) for n, x in zip(names, leaves)}, os.path.join(tmp, PARAMS_FILE))
+        from evla_jax.export_runtime import encode_param
+        from evla_jax.models.inference import weight_bytes
+
+        stored, encoding = {}, {}
+        for n, x in zip(names, leaves):
+            stored[n], kind = encode_param(x)
+            if kind:
+                encoding[n] = kind
+        save_file(stored, os.path.join(tmp, PARAMS_FILE))
         with open(os.path.join(tmp, STATS_FILE), "w") as f:
             json.dump({dataset: entry}, f, indent=2)
         tok = {"kind": "byte", "file": None}
@@ -300,15 +332,18 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
                       "vocab_size": cfg.vocab_size, "use_proprio": cfg.use_proprio,
                       "proprio_dim": cfg.proprio_dim, "use_wrist": cfg.use_wrist,
                       "dtype": cfg.dtype, "param_dtype": cfg.param_dtype,
-                      "serving_layout": serving_layout},
+                      "serving_layout": layout, "serving_choice": why,
+                      "weight_quant": serve_cfg.weight_quant,
+                      "quant_group_size": serve_cfg.quant_group_size if serve_cfg.weight_quant == "int4" else None},
             "policy": {"dataset": dataset, "action_mode": action_mode, "gripper": "1 = open, 0 = closed",
                        "input_image_size": S, "center_crop_scale": float(center_crop_scale),
                        "ensembler": ensembler, "ensembler_config": ens_cfg},
             "tokenizer": tok,
             "inputs": _aval_json(in_spec),
             "outputs": _aval_json(out_spec),
-            "params": {"file": PARAMS_FILE, "names": names,
-                       "count": int(sum(int(np.prod(np.shape(x))) for x in leaves))},
+            "params": {"file": PARAMS_FILE, "names": names, "encoding": encoding,
+                       "count": int(sum(int(np.prod(np.shape(x))) for x in leaves)),
+                       "device_bytes": weight_bytes(leaves)},
             "ensembler_state": _aval_json(list(e_spec)),
             "source": source or {},
             "files": {},
@@ -349,8 +384,12 @@ def main(argv=None) -> int:
     p.add_argument("--tokenizer", default=None, help="tokenizer.model (default: the run's config)")
     p.add_argument("--platforms", default=",".join(PLATFORMS))
     p.add_argument("--overwrite", action="store_true")
-    p.add_argument("--serving-layout", choices=SERVING_LAYOUTS, default="fused",
-                   help="fused: LoRA merged, layers unrolled, projections fused (default); as_trained")
+    p.add_argument("--serving-layout", choices=SERVING_LAYOUTS, default="auto",
+                   help="auto (default): the fastest measured layout within the accuracy bar, else fused "
+                        "(see the module docstring); fused (bf16), int8 / int4 (weight-only decoder, "
+                        "for small cards), fp8, as_trained")
+    p.add_argument("--serving-table", default=None,
+                   help="the measured table 'auto' reads (default: benchmarks/results/serving_layouts.json)")
     p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors (or EVLA_DEBUG=1)")
     a = p.parse_args(argv)
     if not os.path.isdir(a.checkpoint):
@@ -369,8 +408,14 @@ def main(argv=None) -> int:
                         dataset=a.dataset, action_mode=a.action_mode, input_image_size=a.input_size,
                         center_crop_scale=crop, platforms=tuple(a.platforms.split(",")),
                         overwrite=a.overwrite, serving_layout=a.serving_layout,
+                        serving_table=a.serving_table,
                         source={"checkpoint": meta["directory"], "step": meta["step"]})
-    print(f"exported step {meta['step']} of {meta['directory']} to {out}")
+    layout = ""
+    if os.path.isfile(os.path.join(out, MANIFEST_FILE)):
+        with open(os.path.join(out, MANIFEST_FILE)) as f:
+            m = json.load(f)["model"]
+        layout = f" (serving layout {m['serving_layout']}: {m['serving_choice'].get('reason', 'chosen')})"
+    print(f"exported step {meta['step']} of {meta['directory']} to {out}{layout}")
     return 0
 
 

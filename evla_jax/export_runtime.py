@@ -51,6 +51,48 @@ class PolicyStep:
     timing: dict
 
 
+# ----------------------------------------------------------------------------- params the file cannot hold
+# safetensors has no int4 and (through NumPy) no float8 dtype. Those leaves are stored encoded and
+# decoded here to the dtype the artifact's input aval names (manifest params.encoding: name -> kind):
+#   "int4x2":     1-D uint8 of ceil(n/2) bytes, element 2i in the low nibble, 2i+1 in the high one
+#                 (two's complement); the aval gives the shape.
+#   "uint8_bits": the 8-bit float's bit patterns as uint8, same shape.
+def encode_param(x) -> tuple[np.ndarray, Optional[str]]:
+    """A host array safetensors can hold, and its encoding (None: stored as it is)."""
+    import ml_dtypes
+
+    x = np.asarray(x)
+    if x.dtype == ml_dtypes.int4:
+        v = x.astype(np.int8).ravel()
+        if v.size % 2:
+            v = np.concatenate([v, np.zeros(1, np.int8)])
+        u = v.view(np.uint8) & 0xF
+        return (u[0::2] | (u[1::2] << 4)).astype(np.uint8), "int4x2"
+    if "float8" in x.dtype.name:
+        return x.view(np.uint8), "uint8_bits"
+    return x, None
+
+
+def decode_param(stored: np.ndarray, encoding: Optional[str], shape, dtype) -> np.ndarray:
+    """The inverse of encode_param, to the artifact's (shape, dtype)."""
+    if encoding is None:
+        return stored
+    dtype = np.dtype(dtype)
+    n = int(np.prod(shape))
+    if encoding == "int4x2":
+        if stored.dtype != np.uint8 or stored.size != (n + 1) // 2:
+            raise ExportError(f"int4 parameter of shape {tuple(shape)} needs {(n + 1) // 2} packed bytes, "
+                              f"the file holds {stored.size} {stored.dtype}")
+        lo, hi = (stored & 0xF).astype(np.int8), (stored >> 4).astype(np.int8)
+        v = np.stack([lo, hi], axis=-1).ravel()[:n]
+        v = np.where(v >= 8, v - 16, v).astype(np.int8)  # sign of the 4-bit two's complement
+        return v.reshape(shape).astype(dtype)
+    if encoding == "uint8_bits":
+        return stored.view(dtype).reshape(shape)
+    raise ExportError(f"unknown parameter encoding {encoding!r}: the folder was written by a newer "
+                      f"evla_jax; re-export it with this one")
+
+
 def _sha256(path: str) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -156,8 +198,10 @@ class ExportedPolicy:
         missing = [n for n in names if n not in tensors]
         if missing:
             raise ExportError(f"{directory}: params file lacks {len(missing)} tensors, e.g. {missing[:3]}")
-        params = [jax.device_put(tensors[n]) for n in names]
-        expected = step_exp.in_avals[:len(params)]
+        expected = step_exp.in_avals[:len(names)]
+        enc = manifest["params"].get("encoding") or {}
+        params = [jax.device_put(decode_param(tensors[n], enc.get(n), a.shape, a.dtype))
+                  for n, a in zip(names, expected)]
         for n, x, aval in zip(names, params, expected):
             if tuple(x.shape) != tuple(aval.shape) or x.dtype != aval.dtype:
                 raise ExportError(f"{directory}: parameter {n} is {x.shape} {x.dtype}, the artifact "

@@ -160,7 +160,8 @@ def test_manifest_describes_a_portable_artifact(exported, model):
     # the default serving layout merges LoRA (the fused kernels hold exactly the base weights)
     from evla_jax.models.inference import prepare_inference
 
-    assert m["model"]["serving_layout"] == "fused"
+    assert m["model"]["serving_layout"] == "fused"  # "auto" with no measured table for this size
+    assert m["model"]["serving_choice"]["rule"] and m["params"]["encoding"] == {}
     serving = prepare_inference(cfg, state)[2]
     assert m["params"]["count"] == sum(int(np.prod(x.shape)) for x in jax.tree_util.tree_leaves(serving))
     assert not any("lora" in n for n in m["params"]["names"])
@@ -195,14 +196,80 @@ def test_export_refuses_bad_requests_and_writes_atomically(model, exported, tmp_
         E.export_policy(graphdef, state, cfg, two, None, str(tmp_path / "x"))
     with pytest.raises(ValueError, match="action_mode"):
         E.export_policy(graphdef, state, cfg, {"mystery": _stats()[DATASET]}, None, str(tmp_path / "x"))
-    with pytest.raises(ValueError, match="serving_layout"):
-        E.export_policy(graphdef, state, cfg, _stats(), None, str(tmp_path / "x"), serving_layout="int4")
+    with pytest.raises(ValueError, match="serving layout"):
+        E.export_policy(graphdef, state, cfg, _stats(), None, str(tmp_path / "x"), serving_layout="int3")
     monkeypatch.setattr(E, "_sha256", lambda p: (_ for _ in ()).throw(OSError("disk full")))
     target = tmp_path / "atomic"
     with pytest.raises(OSError, match="disk full"):
         E.export_policy(graphdef, state, cfg, _stats(), None, str(target), platforms=("cpu",))
     assert not target.exists() and not [p for p in os.listdir(tmp_path) if ".tmp-" in p]
 
+
+
+def _run_in_process(folder):
+    """The exported folder's two steps on _inputs, in this process (FRESH's loop)."""
+    p = ExportedPolicy.load(folder)
+    state = p.init_state(3)
+    tokens, mask, start = p.tokenize(INSTRUCTIONS)
+    outs = []
+    for step in range(2):
+        images, proprio = _inputs(step)
+        state, out = p.step(state, dict(image=images, tokens=tokens, token_mask=mask, action_start=start,
+                                        proprio=proprio, query=np.ones(3, bool), reset=np.full(3, step == 0),
+                                        new_task=np.full(3, step == 0)))
+        outs.append(jax.device_get(out))
+    return p, outs
+
+
+def test_int8_export_by_the_auto_rule_round_trips(model, tmp_path):
+    """--serving-layout=auto with a measured table that makes int8 the fastest within the bar: the
+    artifact serves int8 weights and gives the in-process int8 layout's actions."""
+    from evla_jax.models.inference import to_serving_layout, weight_bytes
+
+    cfg, graphdef, state = model
+    table = tmp_path / "table.json"
+    ok = dict(batch=1, kl_bins_max=1e-4, ids_equal=1.0, cont_rel=1e-2)
+    table.write_text(json.dumps({cfg.name: {"rows": [dict(layout="fused", median_ms=2.0, **ok),
+                                                     dict(layout="int8", median_ms=1.5, **ok),
+                                                     dict(layout="int4", median_ms=1.0, **dict(ok, cont_rel=0.5))]}}))
+    out = E.export_policy(graphdef, state, cfg, _stats(), None, str(tmp_path / "int8"), input_image_size=INPUT,
+                          platforms=("cpu",), serving_table=str(table))
+    m = json.load(open(os.path.join(out, "manifest.json")))
+    assert m["model"]["serving_layout"] == "int8" and m["model"]["weight_quant"] == "int8"
+    assert m["model"]["serving_choice"]["median_ms"] == 1.5
+    p, got = _run_in_process(out)
+    qweights = [x for n, x in zip(m["params"]["names"], p.params) if "qweight" in n]
+    assert qweights and all(x.dtype == jnp.int8 for x in qweights)
+    cfg_i, graphdef_i, state_i = to_serving_layout(cfg, state, "int8")
+    assert m["params"]["device_bytes"] == weight_bytes(state_i)
+    ref = _reference((cfg_i, graphdef_i, state_i))
+    for step in range(2):
+        for k in ("cont", "disc", "actions"):
+            np.testing.assert_allclose(got[step][k], ref[step][k], atol=2e-5, rtol=1e-5, err_msg=k)
+        np.testing.assert_array_equal(got[step]["horizon"], ref[step]["horizon"])
+    # and int8 is not a copy of the float policy: the quantization changes the continuous actions
+    assert np.abs(np.asarray(ref[0]["cont"]) - np.asarray(_reference(model)[0]["cont"])).max() > 0
+
+
+def test_int4_and_fp8_parameters_survive_the_file():
+    """safetensors has no int4 / float8: encode_param / decode_param carry them bit-exactly."""
+    from evla_jax.export_runtime import decode_param, encode_param
+
+    rng = np.random.default_rng(0)
+    q4 = rng.integers(-8, 8, size=(5, 7)).astype(np.int8)  # 35 nibbles: odd, padded
+    for x, kind in ((q4.astype(jnp.int4), "int4x2"),
+                    (rng.normal(size=(4, 6)).astype(jnp.float8_e4m3fn), "uint8_bits"),
+                    (rng.normal(size=(3,)).astype(np.float32), None)):
+        stored, enc = encode_param(x)
+        assert enc == kind and stored.dtype in (np.uint8, np.float32)
+        back = decode_param(stored, enc, x.shape, x.dtype)
+        assert back.dtype == x.dtype and back.shape == x.shape
+        np.testing.assert_array_equal(back.astype(np.float32), np.asarray(x).astype(np.float32))
+    assert encode_param(q4.astype(jnp.int4))[0].size == 18  # two per byte
+    # the nibble order is the documented one: element 0 low, element 1 high
+    assert encode_param(np.array([1, -2], jnp.int4))[0].tolist() == [0x01 | (0xE << 4)]
+    with pytest.raises(ExportError, match="packed bytes"):
+        decode_param(np.zeros(3, np.uint8), "int4x2", (5, 7), jnp.int4)
 
 
 def test_run_arm_drives_the_simulated_arm_with_the_exported_policy(exported, capsys):

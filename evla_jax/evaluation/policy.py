@@ -273,24 +273,28 @@ class VLAPolicy(_HostCall):
 
 
 def load_policy(checkpoint_dir: str, step: int | None = None, dataset: str | None = None,
-                render_size: int | None = None, serving_layout: str = "fused") -> VLAPolicy:
+                render_size: int | None = None, serving_layout: str = "auto",
+                serving_table: str | None = None) -> VLAPolicy:
     """The VLA saved by train.py in `checkpoint_dir` (a run's workdir or its checkpoints/ folder):
     model config and weights (training.checkpoints.restore_policy: weights only, no optimizer),
     the dataset statistics (`dataset` picks one of several; default the config's first dataset),
     the prompt tokenizer, the eval crop and the dataset's action mode.
 
-    serving_layout "fused" (default) runs the layout the exported artifact serves
-    (models/inference.py:prepare_inference: LoRA merged, layers unrolled, projections fused), so
-    what is evaluated is what is deployed; "as_trained" keeps the training layout."""
+    serving_layout "auto" (default) runs the layout export.py's default would serve (the rule of
+    evla_jax/serving.py: the fastest measured layout within the accuracy bar, else "fused"), so what
+    is evaluated is what is deployed; or name one: "fused" (LoRA merged, layers unrolled,
+    projections fused), "int8" / "int4" / "fp8" (quantized decoder), "as_trained" (the training
+    layout). models/inference.py:to_serving_layout builds it."""
+    from evla_jax import serving
     from evla_jax.actions.tokenizer import get_tokenizer
     from evla_jax.data.augment import AugmentConfig
     from evla_jax.data.datasets import get_spec
     from evla_jax.data.statistics import load_statistics
     from evla_jax.training.checkpoints import restore_policy
 
-    if serving_layout not in ("fused", "as_trained"):
-        raise ValueError(f"serving_layout={serving_layout!r}; use 'fused' (what export serves) or 'as_trained'")
+    serving.check_layout(serving_layout)  # before the restore: a typo fails fast
     mcfg, graphdef, params, meta = restore_policy(checkpoint_dir, step)
+    serving_layout, _ = serving.resolve(serving_layout, mcfg.name, serving_table)  # checks the name
     config = meta["config"]
     table = load_statistics(meta["dataset_statistics"]) if meta["dataset_statistics"] else {}
     if not table:
@@ -301,10 +305,10 @@ def load_policy(checkpoint_dir: str, step: int | None = None, dataset: str | Non
         dataset = first[0] if first and first[0] in table else min(table)
     if dataset not in table:
         raise KeyError(f"no statistics for dataset {dataset!r} in {meta['directory']}; it has {sorted(table)}")
-    if serving_layout == "fused":
-        from evla_jax.models.inference import prepare_inference
+    if serving_layout != "as_trained":
+        from evla_jax.models.inference import to_serving_layout
 
-        mcfg, graphdef, params = prepare_inference(mcfg, params, unroll=True, fuse=True)
+        mcfg, graphdef, params = to_serving_layout(mcfg, params, serving_layout)
     try:
         mode = get_spec(dataset).action_mode
     except (KeyError, ValueError):

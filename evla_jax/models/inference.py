@@ -10,9 +10,15 @@ Steps, each optional and each exact except quantization:
     copies before each GEMM);
   * fuse: q|k|v kernels are concatenated into one `qkv_proj`, gate|up into one `gate_up_proj`
     (one wider GEMM instead of three / two: fewer launches, fuller waves at M ~ 384 rows);
-  * quant="fp8" | "int8": every decoder-layer kernel becomes a quant.QuantLinear (per output
-    channel scales; fp8 also quantizes the activations per row). The vision towers, projector,
-    embeddings, LM head and action head stay in the compute dtype.
+  * quant="fp8" | "int8" | "int4": every decoder-layer kernel becomes a quant.QuantLinear (per
+    output channel scales, int4 per group of `quant_group` inputs; fp8 also quantizes the
+    activations per row). The vision towers, projector, embeddings, LM head and action head stay
+    in the compute dtype.
+
+Named serving layouts (what export.py, the evaluator and the benchmarks select by name):
+    SERVING_LAYOUTS = as_trained | fused | int8 | int4 | fp8   (all but as_trained: unrolled + fused)
+    cfg_i, graphdef_i, state_i = to_serving_layout(cfg, state, "int8")
+    layout_weight_bytes(cfg, "int8")   # exact bytes of the layout's weights, from abstract shapes
 The result is checked against the abstract state of the new config (paths, shapes, dtypes):
 any mismatch is an error that names the parameter. Arrays stay on the device they are on.
 This file changes layouts only; what the layers compute is in llama.py / quant.py.
@@ -22,6 +28,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from evla_jax.models import quant
@@ -36,16 +43,28 @@ def _abstract_state(cfg):
     return nnx.split(nnx.eval_shape(lambda: cfg.create(jax.random.key(0))))
 
 
-def prepare_inference(cfg, state: nnx.State, *, unroll: bool = True, fuse: bool = True,
-                      quant_mode: str | None = None, attention_impl="keep"):
-    """(cfg, state) of any trained layout -> (cfg_i, graphdef_i, state_i) for serving.
-
-    attention_impl: "keep" (the config's), None, "xla" or "cudnn"."""
+def inference_config(cfg, *, unroll: bool = True, fuse: bool = True, quant_mode: str | None = None,
+                     attention_impl="keep", quant_group: int = quant.INT4_GROUP):
+    """The config of the layout prepare_inference builds (no weights touched)."""
     if cfg.weight_quant or cfg.fused_projections:
         raise ValueError(f"config {cfg.name!r} is already an inference layout "
                          f"(fused_projections={cfg.fused_projections}, weight_quant={cfg.weight_quant})")
     if quant_mode is not None and quant_mode not in quant.MODES:
         raise ValueError(f"quant_mode={quant_mode!r}; use None or one of {quant.MODES}")
+    return cfg.replace(lora_rank=0, scan_layers=cfg.scan_layers and not unroll, remat=False,
+                       fused_projections=fuse, weight_quant=quant_mode, quant_group_size=quant_group,
+                       attention_impl=cfg.attention_impl if attention_impl == "keep" else attention_impl)
+
+
+def prepare_inference(cfg, state: nnx.State, *, unroll: bool = True, fuse: bool = True,
+                      quant_mode: str | None = None, attention_impl="keep",
+                      quant_group: int = quant.INT4_GROUP):
+    """(cfg, state) of any trained layout -> (cfg_i, graphdef_i, state_i) for serving.
+
+    attention_impl: "keep" (the config's), None, "xla" or "cudnn". quant_group: int4's group
+    length along the input (quant.int4_group; 0 = per channel)."""
+    new_cfg = inference_config(cfg, unroll=unroll, fuse=fuse, quant_mode=quant_mode,
+                               attention_impl=attention_impl, quant_group=quant_group)
     if cfg.lora_rank:
         state = merge_lora(state, cfg.lora_scale)
     flat = {p: v[...] for p, v in nnx.to_flat_state(state)}
@@ -80,13 +99,10 @@ def prepare_inference(cfg, state: nnx.State, *, unroll: bool = True, fuse: bool 
     # 3. quantize every decoder-layer kernel
     if quant_mode:
         for p in [p for p in flat if p[:2] == _LAYER and p[-1] == "kernel"]:
-            q, s = quant.quantize_kernel(flat.pop(p), quant_mode)
+            q, s = quant.quantize_kernel(flat.pop(p), quant_mode, quant_group)
             flat[p[:-1] + ("qweight",)] = q
             flat[p[:-1] + ("w_scale",)] = s
 
-    new_cfg = cfg.replace(lora_rank=0, scan_layers=stacked, remat=False, fused_projections=fuse,
-                          weight_quant=quant_mode,
-                          attention_impl=cfg.attention_impl if attention_impl == "keep" else attention_impl)
     graphdef, abstract = _abstract_state(new_cfg)
     want = dict(nnx.to_flat_state(abstract))
     extra, missing = sorted(set(flat) - set(want), key=str), sorted(set(want) - set(flat), key=str)
@@ -101,12 +117,79 @@ def prepare_inference(cfg, state: nnx.State, *, unroll: bool = True, fuse: bool 
     return new_cfg, graphdef, nnx.from_flat_state(filled)
 
 
+# ---------------------------------------------------------------- named serving layouts
+SERVING_LAYOUTS = {
+    "as_trained": None,  # the training layout unchanged (LoRA adapters, scanned layers)
+    "fused": dict(unroll=True, fuse=True),
+    "int8": dict(unroll=True, fuse=True, quant_mode="int8"),
+    "int4": dict(unroll=True, fuse=True, quant_mode="int4"),
+    "fp8": dict(unroll=True, fuse=True, quant_mode="fp8"),
+}
+
+
+def _layout_kwargs(layout: str) -> dict | None:
+    if layout not in SERVING_LAYOUTS:
+        raise ValueError(f"serving layout {layout!r}; use one of {sorted(SERVING_LAYOUTS)}")
+    return SERVING_LAYOUTS[layout]
+
+
+def serving_config(cfg, layout: str):
+    """The config a trained-layout `cfg` has in the named serving layout."""
+    kw = _layout_kwargs(layout)
+    return cfg if kw is None else inference_config(cfg, **kw)
+
+
+def to_serving_layout(cfg, state: nnx.State, layout: str):
+    """(cfg, state) of a trained layout -> (cfg_i, graphdef_i, state_i) in the named layout."""
+    kw = _layout_kwargs(layout)
+    if kw is None:
+        return cfg, _abstract_state(cfg)[0], state
+    return prepare_inference(cfg, state, **kw)
+
+
+def _bits(dtype) -> int:
+    dtype = jnp.dtype(dtype)
+    if dtype == jnp.bool_:
+        return 8
+    if jnp.issubdtype(dtype, jnp.integer):
+        return jnp.iinfo(dtype).bits
+    return jnp.finfo(dtype).bits
+
+
+def weight_bytes(tree) -> int:
+    """Bytes of every array (or ShapeDtypeStruct / nnx.Variable) leaf in `tree`, as the device
+    stores them: size * bits / 8, int4 at 4 bits (XLA packs S4 two per byte on the GPU; a NumPy /
+    host int4 array's `nbytes` counts one byte per element). Equals sum(x.nbytes) otherwise."""
+    total_bits = 0
+    for x in jax.tree_util.tree_leaves(tree):
+        total_bits += int(np.prod(x.shape)) * _bits(x.dtype)
+    return (total_bits + 7) // 8
+
+
+def layout_weight_bytes(cfg, layout: str) -> dict:
+    """Exact weight bytes of a trained-layout `cfg` in the named serving layout, per part (vision,
+    projector, llm_layers, llm_embed_head, action_head, other) and "total", computed from the
+    layout's abstract state (nnx.eval_shape: nothing is allocated, a 7B model takes a second)."""
+    _, abstract = _abstract_state(serving_config(cfg, layout))
+    parts: dict = {}
+    for p, v in nnx.to_flat_state(abstract):
+        if p[0] == "language_model":
+            key = "llm_layers" if p[1] == "layers" else "llm_embed_head"
+        elif p[0] in ("vision_backbone", "projector", "action_head"):
+            key = {"vision_backbone": "vision"}.get(p[0], p[0])
+        else:
+            key = "other"
+        parts[key] = parts.get(key, 0) + weight_bytes(v.get_value())
+    parts["total"] = sum(parts.values())
+    return parts
+
+
 def describe(cfg) -> str:
     """A short name of a config's serving layout, for benchmark tables."""
     parts = ["scan" if cfg.scan_layers else "unrolled"]
     if cfg.fused_projections:
         parts.append("fused")
     if cfg.weight_quant:
-        parts.append(cfg.weight_quant)
+        parts.append(cfg.weight_quant if cfg.weight_quant != "int4" else f"int4g{cfg.quant_group_size}")
     parts.append(cfg.attention_impl or "auto-attn")
     return "+".join(parts)

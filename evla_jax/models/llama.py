@@ -21,7 +21,7 @@ Parameter layout vs transformers' LlamaForCausalLM (PyTorch -> here), for the im
 Inference layouts (config.fused_projections / weight_quant; built by inference.prepare_inference,
 never imported or trained): self_attn.qkv_proj.kernel "in (N+2K)*H" = [q | k | v] along out,
 mlp.gate_up_proj.kernel "in 2F" = [gate | up]; with weight_quant, each of these Linears is a
-quant.QuantLinear (qweight "out in" 8-bit, w_scale "out").
+quant.QuantLinear (qweight "out in" 8-bit or int4, w_scale "out", int4 "out G").
 """
 
 from __future__ import annotations
@@ -108,7 +108,8 @@ class DecoderLayer(nnx.Module):
     def __init__(self, cfg, *, init: layers.ParamInit, stack: tuple = ()):
         def lin(i, o):
             if cfg.weight_quant:
-                return QuantLinear(i, o, mode=cfg.weight_quant, dtype=cfg.dtype, stack=stack)
+                return QuantLinear(i, o, mode=cfg.weight_quant, dtype=cfg.dtype, stack=stack,
+                                   group_size=cfg.quant_group_size)
             return Linear(i, o, init=init, use_bias=False, lora_rank=cfg.lora_rank,
                           lora_alpha=cfg.lora_alpha, dtype=cfg.dtype, param_dtype=cfg.param_dtype,
                           kernel_init="normal", stack=stack)

@@ -1,4 +1,5 @@
-"""8-bit linear layers for inference (no adapters, no training): fp8 (w8a8) and int8 (weight-only).
+"""Quantized linear layers for inference (no adapters, no training): fp8 (w8a8), int8 and int4
+(weight-only).
 
     fp8:  y = (q8(x) @ W8^T) * x_scale[..., None] * w_scale[None, :]
           q8(x) = x / x_scale cast to float8_e4m3fn, x_scale = amax|x| / 448 per token (row);
@@ -10,9 +11,18 @@
     int8: y = (x @ W8^T) * w_scale[None, :]   (x in the compute dtype; W8 "out in" int8, amax / 127)
           Weight-only: the weight bytes halve, the arithmetic stays bf16 (XLA fuses the int8 -> bf16
           conversion into the matmul's operand load).
+    int4: y = x @ (W4 * w_scale[:, group])^T  (W4 "out in" jnp.int4 in [-7, 7]; w_scale "out G"
+          float32, amax / 7 over each group of g = in / G consecutive inputs). The group scale
+          varies along the contraction, so it is applied to the weight before the product (in the
+          compute dtype), not in the epilogue. XLA stores S4 arrays two per byte on the GPU and
+          its Triton GEMM reads packed S4 operands (it unpacks them in the kernel); whether the
+          group multiply fuses there too is what benchmarks/policy_latency.py measures.
+          g = int4_group(in, group_size): the largest divisor of `in` <= group_size (128 by
+          default: 4096 and 11008 both take 128), group_size 0 = one group per channel.
 
-Parameters: `qweight` "out in" (8-bit), `w_scale` "out" float32; stacked layers add leading axes.
-`quantize_kernel(kernel "in out", mode)` -> (qweight, w_scale) converts a trained kernel.
+Parameters: `qweight` "out in", `w_scale` "out" (int4: "out G"); stacked layers add leading axes.
+`quantize_kernel(kernel "in out", mode, group_size)` -> (qweight, w_scale) converts a trained
+kernel; `dequantize_kernel` is its inverse (for tests and error reports).
 This file knows nothing of the model's layout (inference.py decides which kernels to quantize).
 """
 
@@ -27,7 +37,10 @@ from evla_jax.models import layers
 FP8 = jnp.float8_e4m3fn
 FP8_MAX = 448.0
 INT8_MAX = 127.0
-MODES = ("fp8", "int8")
+INT4_MAX = 7.0  # symmetric: -8 is never used, so that +-amax are both exact
+INT4_GROUP = 128
+MODES = ("fp8", "int8", "int4")
+_QDTYPE = {"fp8": FP8, "int8": jnp.int8, "int4": jnp.int4}
 
 
 def _check_mode(mode: str):
@@ -35,13 +48,39 @@ def _check_mode(mode: str):
         raise ValueError(f"weight quantization mode {mode!r}; use one of {MODES}")
 
 
-def quantize_kernel(kernel, mode: str):
-    """kernel "... in out" (any float dtype) -> (qweight "... out in", w_scale "... out" float32).
+def int4_group(in_features: int, group_size: int = INT4_GROUP) -> int:
+    """The int4 group length along `in`: the largest divisor of in_features <= group_size
+    (group_size 0: the whole row, i.e. per-channel scales)."""
+    if group_size < 0:
+        raise ValueError(f"group_size={group_size} must be >= 0 (0: one scale per output channel)")
+    if group_size == 0 or group_size >= in_features:
+        return in_features
+    return max(d for d in range(1, group_size + 1) if in_features % d == 0)
 
-    Symmetric, per output channel: w_scale = amax over `in` / (448 for fp8, 127 for int8); an
-    all-zero channel gets scale 1 (its weights quantize to exact zeros)."""
+
+def scale_shape(mode: str, in_features: int, out_features: int, group_size: int = INT4_GROUP) -> tuple:
+    """The w_scale shape (without stack axes) of one layer."""
+    if mode == "int4":
+        return (out_features, in_features // int4_group(in_features, group_size))
+    return (out_features,)
+
+
+def quantize_kernel(kernel, mode: str, group_size: int = INT4_GROUP):
+    """kernel "... in out" (any float dtype) -> (qweight "... out in", w_scale float32).
+
+    Symmetric: w_scale = amax / (448 fp8, 127 int8, 7 int4) over `in` (int4: over each group of
+    `in`), w_scale "... out" (int4 "... out G"); an all-zero channel or group gets scale 1 (its
+    weights quantize to exact zeros). group_size is used by int4 only."""
     _check_mode(mode)
     w = jnp.swapaxes(kernel.astype(jnp.float32), -1, -2)  # "... out in"
+    if mode == "int4":
+        n_in = w.shape[-1]
+        g = int4_group(n_in, group_size)
+        wg = w.reshape(w.shape[:-1] + (n_in // g, g))
+        amax = jnp.max(jnp.abs(wg), axis=-1)
+        scale = jnp.where(amax > 0, amax / INT4_MAX, 1.0).astype(jnp.float32)
+        q = jnp.clip(jnp.round(wg / scale[..., None]), -INT4_MAX, INT4_MAX)
+        return q.astype(jnp.int8).astype(jnp.int4).reshape(w.shape), scale
     amax = jnp.max(jnp.abs(w), axis=-1)
     qmax = FP8_MAX if mode == "fp8" else INT8_MAX
     scale = jnp.where(amax > 0, amax / qmax, 1.0).astype(jnp.float32)
@@ -53,9 +92,20 @@ def quantize_kernel(kernel, mode: str):
     return q, scale
 
 
+def _grouped_weight(qweight, w_scale, dtype):
+    """int4: qweight "... out in" * w_scale "... out G" per group -> "... out in" in `dtype`."""
+    n_in, n_groups = qweight.shape[-1], w_scale.shape[-1]
+    qg = qweight.astype(dtype).reshape(qweight.shape[:-1] + (n_groups, n_in // n_groups))
+    return (qg * w_scale.astype(dtype)[..., None]).reshape(qweight.shape)
+
+
 def dequantize_kernel(qweight, w_scale):
     """The inverse (for tests and error reports): "... out in" -> kernel "... in out" float32."""
-    return jnp.swapaxes(qweight.astype(jnp.float32) * w_scale[..., None], -1, -2)
+    if qweight.dtype == jnp.int4:
+        w = _grouped_weight(qweight, w_scale, jnp.float32)
+    else:
+        w = qweight.astype(jnp.float32) * w_scale[..., None]
+    return jnp.swapaxes(w, -1, -2)
 
 
 def quantize_rows_fp8(x):
@@ -72,13 +122,13 @@ class QuantLinear(nnx.Module):
     state from `inference.prepare_inference` is merged in (zeros, unit scales)."""
 
     def __init__(self, in_features: int, out_features: int, *, mode: str, dtype="bfloat16",
-                 stack: tuple = ()):
+                 stack: tuple = (), group_size: int = INT4_GROUP):
         _check_mode(mode)
         self.mode = mode
         self.dtype = layers.as_dtype(dtype)
-        qdt = FP8 if mode == "fp8" else jnp.int8
-        self.qweight = nnx.Param(jnp.zeros(stack + (out_features, in_features), qdt))
-        self.w_scale = nnx.Param(jnp.ones(stack + (out_features,), jnp.float32))
+        self.qweight = nnx.Param(jnp.zeros(stack + (out_features, in_features), _QDTYPE[mode]))
+        self.w_scale = nnx.Param(jnp.ones(stack + scale_shape(mode, in_features, out_features, group_size),
+                                          jnp.float32))
 
     def __call__(self, x):
         dims = (((x.ndim - 1,), (1,)), ((), ()))
@@ -87,8 +137,11 @@ class QuantLinear(nnx.Module):
             xq, xs = quantize_rows_fp8(x)
             y = jax.lax.dot_general(xq, w, dims, preferred_element_type=jnp.float32)
             y = y * xs[..., None] * self.w_scale[...]
-        else:
+        elif self.mode == "int8":
             y = jax.lax.dot_general(x.astype(self.dtype), w.astype(self.dtype), dims,
                                     preferred_element_type=jnp.float32)
             y = y * self.w_scale[...]
+        else:
+            wd = _grouped_weight(w, self.w_scale[...], self.dtype)
+            y = jax.lax.dot_general(x.astype(self.dtype), wd, dims, preferred_element_type=jnp.float32)
         return y.astype(self.dtype)
