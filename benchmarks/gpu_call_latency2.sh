@@ -1,8 +1,10 @@
 # One device call (one H100, <= 540 s of stages): issue 23's serving layouts, measured one by one.
 #   1. JAX (own process): random 7B weights of sane scale, exported once in the HF layout; at batch 1
-#      the layouts fused, int8, int4, fp8 (models/inference.py), and fused / int8 compiled without
-#      XLA's command buffers (-nocb: a per-compile option; each row's hlo.command_buffer count says
-#      whether it took); fused-nocb and int4 profiled; every variant's outputs saved for parity.
+#      fused, fused-nocb, int8, int8-nocb, int4, then fp8 if the stage's time budget allows
+#      (models/inference.py; -nocb: compiled without XLA's command buffers, a per-compile option,
+#      the same arrays; each row's hlo.command_buffer count says whether it took); fused-nocb and
+#      int4 profiled (int4: whether the group dequantization fused into the GEMMs); every
+#      variant's outputs saved for parity after it runs.
 #   2. PyTorch bf16 reference (own process, the same exported weights): batch 1, then the parity
 #      (KL over the 256 bins, ids, continuous rel. error) of every JAX variant vs torch bf16 / fp32.
 #   3. fused and int8 drawn directly in their layout (no bf16 model in the process) under a
@@ -35,7 +37,7 @@ echo "size $SIZE, weights folder $D, cap $CAP_GIB GiB = fraction ${FRACTION:-non
 
 stamp "1. jax layouts"
 XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 timeout -k 5 "$T_JAX" python $L --size="$SIZE" --batches=1 --iters=$ITERS \
-  --variants=fused,int8,fused-nocb,int8-nocb,int4,fp8 --time-budget=$(( T_JAX - 50 )) \
+  --variants=fused,fused-nocb,int8,int8-nocb,int4,fp8 --time-budget=$(( T_JAX - 60 )) \
   --export-hf="$D/hf_$SIZE" --parity-out="$OUT/parity_jax.npz" --profile="$OUT" --profile-variants=fused-nocb,int4 \
   --out="$OUT/latency_jax.json" > "$OUT/latency_jax.log" 2>&1; echo "jax rc=$?"
 grep -Ev "$FILTER" "$OUT/latency_jax.log" | tail -14
@@ -54,7 +56,7 @@ for V in fused int8; do
 done
 
 stamp "4. the serving table"
-timeout -k 5 60 python benchmarks/serving_table.py --latency="$OUT/latency_jax.json" \
+timeout -k 5 30 python benchmarks/serving_table.py --latency="$OUT/latency_jax.json" \
   --parity="$OUT/latency_torch.json" --direct="$OUT/direct_fused.json,$OUT/direct_int8.json" \
   --against=$AGAINST --out="$OUT/serving_layouts.json"; echo "table rc=$?"
 python - "$OUT/latency_jax.json" <<'PY'

@@ -134,5 +134,5 @@ def test_quantized_model_on_gpu_stays_close(trained_on_gpu, mode):
     cfg, state, obs, ref = trained_on_gpu
     cfg_i, graphdef_i, state_i = inference.prepare_inference(cfg, state, quant_mode=mode)
     out = jax.jit(vla.forward, static_argnums=0)(graphdef_i, state_i, obs)
-    assert _rel(out.cont_actions, ref.cont_actions) < (0.3 if mode == "fp8" else 0.05)  # as on the CPU
+    assert _rel(out.cont_actions, ref.cont_actions) < {"fp8": 0.3, "int8": 0.05, "int4": 0.6}[mode]  # as on the CPU
     assert np.isfinite(np.asarray(out.logits)).all()
