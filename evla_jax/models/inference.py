@@ -1,6 +1,6 @@
 """Convert a trained VLA state into the layout that serves it fastest (same function, fewer launches).
 
-    cfg_i, graphdef_i, state_i = prepare_inference(cfg, state, unroll=True, fuse=True, quant=None)
+    cfg_i, graphdef_i, state_i = prepare_inference(cfg, state, unroll=True, fuse=True, quant_mode=None)
     out = vla.predict(graphdef_i, state_i, obs)        # same outputs as vla.predict(graphdef, state, obs)
 
 Steps, each optional and each exact except quantization:
@@ -10,17 +10,17 @@ Steps, each optional and each exact except quantization:
     copies before each GEMM);
   * fuse: q|k|v kernels are concatenated into one `qkv_proj`, gate|up into one `gate_up_proj`
     (one wider GEMM instead of three / two: fewer launches, fuller waves at M ~ 384 rows);
-  * quant="fp8" | "int8" | "int4": every decoder-layer kernel becomes a quant.QuantLinear (per
+  * quant_mode="fp8" | "int8" | "int4": every decoder-layer kernel becomes a quant.QuantLinear (per
     output channel scales, int4 per group of `quant_group` inputs; fp8 also quantizes the
     activations per row). The vision towers, projector, embeddings, LM head and action head stay
-    in the compute dtype.
+    as trained.
+The result is checked against the abstract state of the new config (paths, shapes, dtypes):
+any mismatch is an error that names the parameter. Arrays stay on the device they are on.
 
 Named serving layouts (what export.py, the evaluator and the benchmarks select by name):
     SERVING_LAYOUTS = as_trained | fused | int8 | int4 | fp8   (all but as_trained: unrolled + fused)
     cfg_i, graphdef_i, state_i = to_serving_layout(cfg, state, "int8")
     layout_weight_bytes(cfg, "int8")   # exact bytes of the layout's weights, from abstract shapes
-The result is checked against the abstract state of the new config (paths, shapes, dtypes):
-any mismatch is an error that names the parameter. Arrays stay on the device they are on.
 This file changes layouts only; what the layers compute is in llama.py / quant.py.
 """
 
