@@ -130,7 +130,9 @@ def _protocol():
 class SerialArm(Arm):
     """The real arm: Arduino Uno + PCA9685 behind deploy/protocol.py's ArmLink."""
 
-    keepalive_s = 0.1  # re-send the last command this often while waiting (firmware holds at 200 ms)
+    # re-send the last command this often while waiting: the firmware holds after 200 ms without a
+    # frame, and 4x margin keeps a loaded host (USB latency, a busy CPU) from reaching it
+    keepalive_s = 0.05
 
     def __init__(self, port: str, calibration: Optional[Calibration] = None, safety=None,
                  timeout: float = 0.1, retries: int = 3, boot_timeout: float = 3.0, link=None):
