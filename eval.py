@@ -30,6 +30,8 @@ cli.check_config_flag()
 from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
+from evla_jax.training.run_status import eval_seed, trained_tasks  # noqa: E402  (no jax import)
+
 ALL = "cont,ar,adahorizon,act_temporal,cogact,hybridvla"
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Training config (defaults for eval and workdir).")
 _CKPT = flags.DEFINE_string("checkpoint", None, "Run workdir or its checkpoints/ folder (policy=vla).")
@@ -73,24 +75,6 @@ def parse_ensemblers(text: str):
     return out
 
 
-def _eval_seed(cfg) -> int:
-    """The run's evaluation seed (config.seed + 200000 unless config.eval.seed is set; 200007 for
-    no run): disjoint from its training and validation episodes (training/pipeline.py)."""
-    if cfg is None:
-        return 7 + 200_000
-    ev = cfg.get("eval") or {}
-    return int(ev["seed"]) if ev.get("seed") is not None else int(cfg.get("seed", 7)) + 200_000
-
-
-def _trained_tasks(cfg):
-    """The tasks the config trains on when it cuts the suite (configs/sim.py:cpu), else None."""
-    c = cfg.get("collect") if cfg is not None else None
-    only = c.get("tasks") if c else None
-    if not only:
-        return None
-    return only.split(",") if isinstance(only, str) else list(only)
-
-
 def _floats(text):
     return [float(x) for x in text.split(",") if x.strip()]
 
@@ -117,7 +101,7 @@ def main(argv):
             raise app.UsageError("--checkpoint=DIR is required for --benchmark=libero")
         res = libero.run_libero(ckpt, suites=_LIBERO.value.split(","), trials=_TRIALS.value,
                                 ensemblers=parse_ensemblers(_ENS.value or "adahorizon"),
-                                seed=seeds[0] if seeds else _eval_seed(cfg),
+                                seed=seeds[0] if seeds else eval_seed(cfg),
                                 workers=_WORKERS.value or None, out_dir=out, name=_NAME.value, step=_STEP.value)
         print(res["summary"])
         print(f"reports: {res['run_dir']}")
@@ -132,7 +116,7 @@ def main(argv):
     # without --config, the checkpoint's own saved config says the run's seeds and tasks
     run_cfg = cfg if cfg is not None else getattr(policy, "run_config", None)
     if not seeds:
-        seeds = [_eval_seed(run_cfg)]
+        seeds = [eval_seed(run_cfg)]
     suites = _SUITES.value or ev.get("suite", "in_distribution")
     suites = list(rollout.GENERALIZATION) if suites == "generalization" else suites.split(",")
     ens = parse_ensemblers(_ENS.value or ALL)
@@ -142,7 +126,7 @@ def main(argv):
         num_envs=_NUM_ENVS.value or ev.get("num_envs", 32), seeds=seeds, backend=_BACKEND.value,
         max_steps=_MAX_STEPS.value or None, videos=_VIDEOS.value, render_size=_RENDER.value or None,
         tasks=[t for t in _TASKS.value.split(",") if t] or (
-            _trained_tasks(run_cfg) if all(rollout.resolve_suite(x) == "real" for x in suites) else None))
+            trained_tasks(run_cfg) if all(rollout.resolve_suite(x) == "real" for x in suites) else None))
     result.meta.update(checkpoint=os.path.abspath(ckpt) if ckpt and _POLICY.value == "vla" else None,
                        command=" ".join(sys.argv))
     run_dir = report.write_report(out, result, _NAME.value)

@@ -99,12 +99,13 @@ def run(a, policy):
     from evla_jax.evaluation import control, rollout
     from evla_jax.sim import tasks as sim_tasks
 
-    cfg = getattr(policy, "run_config", None) or {}
-    if a.tasks is None and (cfg.get("collect") or {}).get("tasks"):  # the tasks the run trained on
-        a.tasks = [t for t in str(cfg["collect"]["tasks"]).split(",") if t]
+    from evla_jax.training.run_status import eval_seed, trained_tasks
+
+    cfg = getattr(policy, "run_config", None)  # a checkpoint's saved config (None: a test policy)
+    if a.tasks is None:
+        a.tasks = trained_tasks(cfg)
     if a.seed is None:
-        ev = cfg.get("eval") or {}
-        a.seed = int(ev["seed"]) if ev.get("seed") is not None else int(cfg.get("seed", 7)) + 200_000
+        a.seed = eval_seed(cfg)
     sim_suite = rollout.resolve_suite(a.suite)
     names = [t.name for t in sim_tasks.suite(sim_suite)]
     tasks = [t for t in sim_tasks.suite(sim_suite) if not a.tasks or t.name in a.tasks]

@@ -402,8 +402,6 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
 def eval_tasks(config):
     """The task names the final evaluation runs: config.collect.tasks when the config trains on
     part of the suite (the CPU default may), else None (the whole suite)."""
-    c = config.get("collect")
-    if not c or not c.get("tasks"):
-        return None
-    only = c.tasks
-    return only.split(",") if isinstance(only, str) else list(only)
+    from evla_jax.training.run_status import trained_tasks
+
+    return trained_tasks(config)

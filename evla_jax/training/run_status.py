@@ -1,6 +1,6 @@
 """What a run folder says about itself, read without jax, Orbax or the model (train.py asks
 before it imports them): the newest complete checkpoint step, a saved evaluation report that
-matches the config's eval settings, the final loss of a finished run (train_summary.json,
+matches the config's eval settings, its evaluation seed and trained tasks, the final loss of a finished run (train_summary.json,
 written by training/console.py). Nothing here writes.
 """
 
@@ -35,16 +35,30 @@ def saved_evaluation(config, step: int) -> str | None:
             continue
         cells = meta.get("cells") or [""]
         if (meta.get("suites") == [ev.suite] and meta.get("episodes_per_task") == ev.episodes_per_task
-                and meta.get("num_envs") == ev.num_envs and meta.get("seeds") == [_eval_seed(config)]
+                and meta.get("num_envs") == ev.num_envs and meta.get("seeds") == [eval_seed(config)]
                 and str(cells[0]).startswith(str(ev.ensembler))):
             return os.path.dirname(path)
     return None
 
 
-def _eval_seed(config) -> int:
-    """training.pipeline.eval_seed without importing it (it imports jax)."""
-    seed = config.eval.get("seed", None)
-    return int(seed) if seed is not None else int(config.seed) + 200_000
+def eval_seed(config) -> int:
+    """training.pipeline.eval_seed without importing it (it imports jax), of a ConfigDict or of a
+    checkpoint's saved config (a dict): config.eval.seed, else config.seed + 200000 (disjoint from
+    the run's training and validation episodes); 200007 for no config (the default seed 7)."""
+    if config is None:
+        return 7 + 200_000
+    seed = (config.get("eval") or {}).get("seed", None)
+    return int(seed) if seed is not None else int(config.get("seed", 7)) + 200_000
+
+
+def trained_tasks(config) -> list[str] | None:
+    """The tasks a config trains on when it cuts the suite (configs/sim.py:cpu), else None; of a
+    ConfigDict or a checkpoint's saved config (a dict)."""
+    c = config.get("collect") if config is not None else None
+    only = c.get("tasks") if c else None
+    if not only:
+        return None
+    return [t for t in only.split(",") if t] if isinstance(only, str) else list(only)
 
 
 def final_loss_line(workdir: str, history: list, step: int | None = None) -> str | None:
