@@ -32,6 +32,13 @@ VARIANTS = {
     "bare": dict(prompt="bare", max_tokens=116, attention_impl=None, host_devices=0),
     "bare+matmul": dict(prompt="bare", max_tokens=116, attention_impl="matmul", host_devices=0),
     "default": dict(prompt="bare", max_tokens=116, attention_impl="matmul", host_devices=2),
+    # candidate perception upgrades of the default (issue 16, session 5): wider towers, finer images
+    "mini-towers": dict(prompt="bare", max_tokens=116, attention_impl="matmul", host_devices=2,
+                        overrides=dict(dino="mini/14", siglip="mini/14")),
+    "112px-p28": dict(prompt="bare", max_tokens=116, attention_impl="matmul", host_devices=2,
+                      overrides=dict(image_size=112, dino="mu/28", siglip="mu-so/28")),
+    "84px-p14": dict(prompt="bare", max_tokens=116, attention_impl="matmul", host_devices=2,
+                     overrides=dict(image_size=84)),
 }
 
 CHILD = r'''
@@ -45,6 +52,8 @@ from evla_jax.training import sharding as shd, trainer
 c = get_config("cpu")
 for k in ("prompt", "max_tokens", "attention_impl"):
     c.model.overrides[k] = v[k]
+for k, x in v.get("overrides", {}).items():
+    c.model.overrides[k] = x
 b = trainer.build(c)
 src = trainer.FakeSource(b.model_config, int(c.train.batch_size))
 state = b.state
