@@ -1,13 +1,41 @@
-"""Shared by the benchmark scripts: random weights of sane scale in OUR model, and the parity
-metrics (KL of the LM-head distributions, relative errors) used to compare two implementations.
+"""Shared by the benchmark scripts: random weights of sane scale in OUR model, the parity
+metrics (KL of the LM-head distributions, relative errors) used to compare two implementations,
+and the results record (date, command, machine; written atomically).
 Importing this module does not touch the JAX backend (scripts set their XLA env first)."""
 
 from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import sys
+import tempfile
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+
+
+# ---------------------------------------------------------------- results records
+def record_header(script: str, argv=None, machine: str = "CPU only") -> dict:
+    """date (UTC), the command that ran `script` (benchmarks/<script>) with `argv` (default
+    sys.argv[1:]) and the machine (processor, cores, `machine`)."""
+    args = argv if argv is not None else sys.argv[1:]
+    return {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "command": f"python benchmarks/{script} " + " ".join(args),
+            "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores ({machine})"}
+
+
+def write_record(path: str, rec: dict) -> None:
+    """Write `rec` as JSON to `path` atomically (a temporary file in the same folder, renamed)."""
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        json.dump(rec, f, indent=1)
+    os.replace(tmp, path)
+    print(f"wrote {path}")
 
 
 # ---------------------------------------------------------------- random weights in our model

@@ -16,13 +16,10 @@ date, load average before and after). Measures only; asserts nothing.
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import platform
 import subprocess
 import sys
-import tempfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
@@ -89,6 +86,8 @@ def main(argv=None):
     ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "cpu_step.json"))
     a = ap.parse_args(argv)
+    from benchmarks import common  # jax and flax: after the arguments (the children set XLA's flags)
+
     load0 = os.getloadavg()
     runs = {n: [] for n in a.variants}
     for r in range(a.repeats):
@@ -107,17 +106,10 @@ def main(argv=None):
     for r in rows:
         print(f"{r['variant']:<13} {r['seq_len'] or 0:>4} {max(r['host_devices'], 1):>7} {r['step_s']:>7.3f} "
               f"{1 / r['step_s']:>7.2f} {base / r['step_s']:>9.2f}x")
-    rec = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-           "command": "python benchmarks/cpu_step.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-           "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (CPU only)",
+    rec = {**common.record_header("cpu_step.py", argv),
            "load_average_before": load0, "load_average_after": os.getloadavg(),
            "batch": 16, "rows": rows}
-    os.makedirs(os.path.dirname(a.out), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(a.out), suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(rec, f, indent=1)
-    os.replace(tmp, a.out)
-    print(f"wrote {a.out}")
+    common.write_record(a.out, rec)
 
 
 if __name__ == "__main__":

@@ -17,27 +17,22 @@ from __future__ import annotations
 
 import argparse
 import collections
-import datetime
-import json
+import functools
 import os
-import platform
 import sys
-import tempfile
+
+import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
 
 
 def _first(mask):
-    import numpy as np
-
     return int(np.argmax(mask)) if mask.any() else -1
 
 
 def episode_stats(eef, obj, grip):
     """eef, obj: [T, 3] m; grip: [T] env command (1 open .. 0 closed)."""
-    import numpy as np
-
     d = eef - obj
     dxy = np.linalg.norm(d[:, :2], axis=1)
     tc = _first(grip < 0.5)
@@ -59,8 +54,9 @@ def main(argv=None):
     ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "failure_anatomy_cpu.json"))
     a = ap.parse_args(argv)
 
-    import numpy as np
+    import jax
 
+    from benchmarks import common
     from evla_jax.evaluation import policy as P, sweep
     from evla_jax.sim import collect, cpu_env, tasks as sim_tasks
     from evla_jax.training.pipeline import EVAL_SEED_OFFSET, VAL_SEED_OFFSET
@@ -69,21 +65,24 @@ def main(argv=None):
     log = collections.defaultdict(list)
     step = cpu_env.CpuEnv.step
 
+    @functools.lru_cache(maxsize=None)
+    def positions(obj):  # [N, nq] -> (gripper tip [N, 3], object [N, 3]), one compile per object
+        return jax.jit(jax.vmap(lambda q: (sim_tasks.eef_pos(q), sim_tasks.body_pos(q, obj))))
+
     def recording_step(self, action):
         out = step(self, action)
         if self.task.obj:
-            log[self.task.name].append((np.stack([np.asarray(sim_tasks.eef_pos(q)) for q in self.qpos]),
-                                        np.stack([np.asarray(sim_tasks.body_pos(q, self.task.obj)) for q in self.qpos]),
-                                        np.asarray(action)[:, 6].copy()))
+            eef, obj = positions(self.task.obj)(self.qpos.astype(np.float32))
+            log[self.task.name].append((np.asarray(eef), np.asarray(obj), np.asarray(action)[:, 6].copy()))
         return out
 
     policy = P.load_policy(a.checkpoint)
     offset = VAL_SEED_OFFSET if a.stream == "validation" else EVAL_SEED_OFFSET
-    val_seed = int((policy.run_config or {}).get("seed", 7)) + offset
+    seed = int((policy.run_config or {}).get("seed", 7)) + offset
     cpu_env.CpuEnv.step = recording_step
     try:
         result = sweep.run_sweep(policy, ["in_distribution"], sweep.make_cells([a.ensembler]),
-                                 episodes_per_task=a.episodes, num_envs=a.episodes, seeds=[val_seed],
+                                 episodes_per_task=a.episodes, num_envs=a.episodes, seeds=[seed],
                                  backend="cpu", tasks=names)
     finally:
         cpu_env.CpuEnv.step = step
@@ -95,10 +94,10 @@ def main(argv=None):
                for i in range(eef.shape[1])]
         env = cpu_env.CpuEnv(sim_tasks.get_task(name), a.episodes, render=False, nthread=2)
         try:  # the expert's own close times on fresh layouts (collection's keys, a seed of its own)
-            _, rec = collect.run_batch(env, collect.batch_key(123, 0, 0), record=True)
+            _, expert_eps = collect.run_batch(env, collect.batch_key(123, 0, 0), record=True)
         finally:
             env.close()
-        expert_close = [_first(e["action"][:, 6] > 0) for e in rec]  # stored: LIBERO gripper, +1 closes
+        expert_close = [_first(e["action"][:, 6] > 0) for e in expert_eps]  # stored: LIBERO gripper, +1 closes
         ok = [e for e in eps if e["success"]]
         rows[name] = {"policy": eps, "expert_first_close_t": expert_close, "successes": len(ok),
                       "successes_lifted": sum(e["object_rise_mm"] > 10 for e in ok)}
@@ -110,16 +109,10 @@ def main(argv=None):
     print("\nsuccesses (the env's predicate) and those in which the object rose > 10 mm (a grasp, not a push):")
     for name, r in rows.items():
         print(f"  {name}: {r['successes']}/{len(r['policy'])}, lifted {r['successes_lifted']}")
-    rec = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-           "command": "python benchmarks/failure_anatomy.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-           "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (CPU only), MuJoCo C",
-           "checkpoint": os.path.abspath(a.checkpoint), "stream": a.stream, "seed": val_seed, "ensembler": a.ensembler, "tasks": rows}
-    os.makedirs(os.path.dirname(a.out), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(a.out), suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(rec, f, indent=1)
-    os.replace(tmp, a.out)
-    print(f"wrote {a.out}")
+    rec = {**common.record_header("failure_anatomy.py", argv, "CPU only, MuJoCo C"),
+           "checkpoint": os.path.abspath(a.checkpoint), "stream": a.stream, "seed": seed, "ensembler": a.ensembler,
+           "tasks": rows}
+    common.write_record(a.out, rec)
 
 
 if __name__ == "__main__":

@@ -18,12 +18,8 @@ Prints successes per task and perturbation, writes benchmarks/results/grasp_tole
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
-import platform
 import sys
-import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -58,6 +54,7 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
+    from benchmarks import common
     from evla_jax.sim import collect, cpu_env, expert, tasks as sim_tasks
 
     original = expert._grasp_target
@@ -90,17 +87,10 @@ def main(argv=None):
     print(f"\n{'perturbation':<13}" + "".join(f"{k[:22]:>24}" for k in names))
     for r in rows:
         print(f"{r['perturbation']:<13}" + "".join(f"{r[k]:>21}/{n * batches}" for k in names))
-    rec = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-           "command": "python benchmarks/grasp_tolerance.py " + " ".join(argv if argv is not None else sys.argv[1:]),
-           "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores (CPU only), MuJoCo C",
+    rec = {**common.record_header("grasp_tolerance.py", argv, "CPU only, MuJoCo C"),
            "episodes": n * batches, "seed": a.seed, "wall_s": round(time.time() - t0, 1),
            "perturbations": {k: PERTURB[k] for k in a.perturb}, "rows": rows}
-    os.makedirs(os.path.dirname(a.out), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(a.out), suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(rec, f, indent=1)
-    os.replace(tmp, a.out)
-    print(f"wrote {a.out}")
+    common.write_record(a.out, rec)
 
 
 if __name__ == "__main__":
