@@ -123,7 +123,8 @@ def main(argv):
     cells = sweep.make_cells(ens, _floats(_THR.value) or None)
     result = sweep.run_sweep(
         policy, suites, cells, episodes_per_task=_EPISODES.value or ev.get("episodes_per_task", 10),
-        num_envs=_NUM_ENVS.value or ev.get("num_envs", 32), seeds=seeds, backend=_BACKEND.value,
+        num_envs=_NUM_ENVS.value or ev.get("num_envs", 32), seeds=seeds,
+        backend=_BACKEND.value if _BACKEND.value != "auto" else ev.get("backend", "auto"),
         max_steps=_MAX_STEPS.value or None, videos=_VIDEOS.value, render_size=_RENDER.value or None,
         tasks=[t for t in _TASKS.value.split(",") if t] or (
             trained_tasks(run_cfg) if all(rollout.resolve_suite(x) == "real" for x in suites) else None))

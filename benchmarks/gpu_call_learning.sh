@@ -1,26 +1,28 @@
-# Device call for issue 16 (one H100, about 8 min): two processes share the GPU.
+# Device call for issue 16 (one H100/H200, under 10 min): two processes share the GPU.
 #  A: the CPU default (configs/sim.py:cpu: its model, 56 px, its six tasks) and variants, trained on the
 #     GPU (the same learning, minutes instead of hours), judged on held-out episodes and
 #     validation seeds only;
 #  B: the `small` model recipe (configs/sim.py:gpu, 112 px): collect, train with held-out
 #     validation and a closed-loop curve, then the final evaluation on the EVALUATION seeds.
-# Each writes its JSON after every variant; the tables are printed last.
+# Evaluations use the MuJoCo C twin with the policy on the GPU (--backend cpu): MJX compiles once per
+# task (~90 s each on an H200), which stalled the first call of 2026-12-17 for its whole length.
+# Each writes its JSON after every variant; training logs a line every 30 s; the tables are printed last.
 #   carry: .wheels (benchmarks/fetch_wheels.sh)
 source benchmarks/gpu_setup.sh
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 mkdir -p "$OUT/cpu" "$OUT/gpu"
+A_S=${A_S:-500}; B_S=${B_S:-540}
 A_VARIANTS=${A_VARIANTS:-"default: ; \
 lr2e3: optim.lr=2e-3 optim.warmup_steps=100 ; \
-steps8k: train.steps=8000 optim.total_steps=8000 ; \
-bs32: train.batch_size=32 ; \
-aug: data.augment=True"}
-B_VARIANTS=${B_VARIANTS:-"small: model.overrides.use_proprio=True train.steps=4000 optim.total_steps=4000 train.time_budget_s=170 train.eval_every=1000 train.eval_episodes=2"}
-timeout 470 python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 46 \
-  --val_episodes 3 --eval_episodes 4 --eval_num_envs 48 --num_envs 48 --total_s 455 \
+noproprio: model.overrides.use_proprio=False ; \
+steps8k: train.steps=8000 optim.total_steps=8000 train.time_budget_s=120"}
+B_VARIANTS=${B_VARIANTS:-"small: train.steps=6000 optim.total_steps=6000 train.time_budget_s=190 train.eval_every=1500 train.eval_episodes=2"}
+timeout $((A_S + 10)) python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 46 \
+  --val_episodes 3 --eval_episodes 8 --eval_num_envs 48 --num_envs 48 --total_s $A_S --backend cpu \
   --variants "$A_VARIANTS" > "$OUT/a.log" 2>&1 &
-timeout 485 python benchmarks/learning_sweep.py --out "$OUT/gpu" --work /tmp/lw_gpu --base gpu --episodes 150 \
-  --collect_s 100 --val_episodes 3 --eval_episodes 4 --final_eval_episodes 50 --eval_num_envs 50 --num_envs 50 \
-  --total_s 470 --copy_curves --variants "$B_VARIANTS" > "$OUT/b.log" 2>&1 &
+timeout $((B_S + 10)) python benchmarks/learning_sweep.py --out "$OUT/gpu" --work /tmp/lw_gpu --base gpu --episodes 150 \
+  --collect_s 100 --val_episodes 3 --eval_episodes 2 --final_eval_episodes 50 --eval_num_envs 50 --num_envs 50 \
+  --total_s $B_S --backend cpu --copy_curves --variants "$B_VARIANTS" > "$OUT/b.log" 2>&1 &
 wait
-grep -v -i "warp" "$OUT/a.log" | tail -12
-grep -v -i "warp" "$OUT/b.log" | tail -8
+grep -v -i "warp" "$OUT/a.log" | grep -v "^\[.*\] val at" | tail -14
+grep -v -i "warp" "$OUT/b.log" | grep -v "^\[.*\] val at" | tail -14

@@ -97,6 +97,9 @@ def main(argv=None):
     ap.add_argument("--final_eval_episodes", type=int, default=0,
                     help="> 0: also evaluate each variant on the EVALUATION seeds (training.pipeline.eval_seed), "
                          "this many episodes per task: the reported figure, never used to choose a variant")
+    ap.add_argument("--backend", default="cpu", choices=["cpu", "mjx", "auto"],
+                    help="rollout path of the checks and evaluations (cpu: MuJoCo C + the policy on the device; "
+                         "mjx compiles once per task, ~90 s each on an H200)")
     ap.add_argument("--copy_curves", action="store_true", help="copy each variant's learning_curve.png to --out")
     a = ap.parse_args(argv)
     t_start = time.monotonic()
@@ -150,6 +153,7 @@ def main(argv=None):
         c.workdir = os.path.join(a.work, vname)
         c.data.source = "memory"
         c.eval.enabled = False
+        c.eval.backend = a.backend
         if a.tasks:
             with c.collect.unlocked():
                 c.collect.tasks = a.tasks
@@ -165,13 +169,15 @@ def main(argv=None):
             row["train_s"] = round(time.monotonic() - t0, 1)
             row["final_train"] = tr[-1] if tr else None
             row["val"] = vals
+            results["variants"][vname] = row  # written now too: a call cut short keeps the training rows
+            write_json(path, results)
             t1 = time.monotonic()
             from evla_jax.evaluation import evaluate, load_policy
 
             policy = load_policy(c.workdir)
             r = evaluate(policy, c.eval.suite, c.eval.ensembler, a.eval_episodes, a.eval_num_envs,
                          pipeline.val_seed(c), None, videos=0, progress=False,
-                         tasks=[t.name for t in tasks])
+                         tasks=[t.name for t in tasks], backend=a.backend)
             row["closed_loop"] = {"success": r["success_rate"], "ci95": r["ci95"],
                                   "episodes": sum(x["episodes"] for x in r["per_cell"].values()),
                                   "seconds": round(time.monotonic() - t1, 1)}
@@ -180,7 +186,7 @@ def main(argv=None):
                 t2 = time.monotonic()
                 r = evaluate(policy, c.eval.suite, c.eval.ensembler, a.final_eval_episodes, a.eval_num_envs,
                              pipeline.eval_seed(c), os.path.join(c.workdir, "eval"), videos=1, progress=False,
-                             tasks=[t.name for t in tasks])
+                             tasks=[t.name for t in tasks], backend=a.backend)
                 row["final_eval"] = {"seed": pipeline.eval_seed(c), "success": r["success_rate"], "ci95": r["ci95"],
                                      "episodes": sum(x["episodes"] for x in r["per_cell"].values()),
                                      "per_task": per_task_counts(r["records"]), "seconds": round(time.monotonic() - t2, 1)}

@@ -237,7 +237,8 @@ def make_closed_loop_hook(config, transform, tokenizer):
                            statistics=transform.statistics[0], tokenizer=tokenizer, crop_scale=crop,
                            action_mode=mode, name="train")
         r = evaluate(policy, ev.suite, ev.ensembler, int(config.train.get("eval_episodes", 2)),
-                     int(ev.num_envs), val_seed(config), None, videos=0, progress=False, tasks=tasks)
+                     int(ev.num_envs), val_seed(config), None, videos=0, progress=False, tasks=tasks,
+                     backend=str(ev.get("backend", "auto")))
         return {"success": r["success_rate"], "episodes": sum(c["episodes"] for c in r["per_cell"].values())}
 
     return (int(config.train.eval_every), "closed_loop", fn)
@@ -395,7 +396,8 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
                                           episodes_per_task=config.eval.episodes_per_task,
                                           num_envs=config.eval.num_envs, seed=eval_seed(config),
                                           out_dir=os.path.join(config.workdir, "eval"),
-                                          tasks=eval_tasks(config))
+                                          tasks=eval_tasks(config),
+                                          backend=str(config.eval.get("backend", "auto")))
     return out
 
 

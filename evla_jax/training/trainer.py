@@ -254,6 +254,7 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
     # only once their step is done, so a log step never waits for the device.
     bar = None
     clock = {"t": 0.0, "n": start}
+    quiet = {"t": time.perf_counter()}  # without a progress bar, a log line every 30 s instead
 
     def on_done(step: int, m, now: float):
         bar.update(step - bar.n)
@@ -266,6 +267,11 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
         mlog.write({"kind": "train", **row})
         bar.set_postfix(loss=f"{row['loss']:.3f}", ce=f"{row['ce']:.3f}", l1=f"{row['l1']:.3f}",
                         acc=f"{row['token_accuracy']:.2f}", sps=f"{sps:.1f}", **hook_post)
+        if not progress and (now - quiet["t"] >= 30 or step == total_micro):
+            quiet["t"] = now
+            log(f"step {step}/{total_micro} loss {row['loss']:.3f} l1 {row['l1']:.4f} "
+                f"acc {row['token_accuracy']:.2f} {sps:.0f} samples/s "
+                f"({time.monotonic() - t_run:.0f} s)")
 
     inflight = console.InFlight(on_done)
     with console.CtrlC(ckpt.directory) as stop:
@@ -307,6 +313,9 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
                 mlog.write(row)
                 hook_post.update({k.replace("val_", "v_"): f"{v:.3g}" for k, v in vals.items()
                                   if k in ("val_l1_ratio", "success")})
+                if not progress:
+                    log(f"{name} at step {micro} ({row['seconds']:.0f} s): "
+                        + " ".join(f"{k}={v:.4g}" for k, v in vals.items()))
                 clock["t"] += time.perf_counter() - t_h  # the hook's time is not training throughput
             if stop.stop:
                 break
