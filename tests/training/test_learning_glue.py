@@ -327,6 +327,7 @@ def _wire(c, monkeypatch):
 
     def final_eval(*a, **kw):
         got["eval_seed"] = kw.get("seed")
+        got["eval_backend"] = kw.get("backend")
         out = _zero_evaluate()(*a, **kw)
         streams["eval"] = _take(_RecorderEnv)
         return out
@@ -334,6 +335,13 @@ def _wire(c, monkeypatch):
     monkeypatch.setattr(collect, "collect", rec_collect)
     monkeypatch.setattr(trainer, "run", fake_run)
     monkeypatch.setattr(ev_pkg, "evaluate_checkpoint", final_eval)
+    real_evaluate = ev_pkg.evaluate
+
+    def hook_evaluate(*a, **kw):  # the closed-loop hook's evaluator
+        got["hook_backend"] = kw.get("backend")
+        return real_evaluate(*a, **kw)
+
+    monkeypatch.setattr(ev_pkg, "evaluate", hook_evaluate)
     monkeypatch.setattr(ev_policy, "VLAPolicy", lambda **kw: ZeroPolicy())
     pipeline.train_from_config(c, log=lambda s: None, progress=False)
     for every, name, fn in got["hooks"]:
@@ -359,6 +367,9 @@ def test_train_from_config_seeds_augmentation_and_disjoint_layouts(recorder, mon
     assert got["collect_seeds"] == [c.seed]
     assert [name for _, name, _ in got["hooks"]] == ["val", "closed_loop"]
     assert got["eval_seed"] == pipeline.eval_seed(c)
+    # the rollout path the config names reaches both evaluations (on a GPU host "auto" would be MJX,
+    # which compiles once per task)
+    assert c.eval.backend == "cpu" and got["eval_backend"] == "cpu" and got["hook_backend"] == "cpu"
     assert len({c.seed, pipeline.val_seed(c), pipeline.eval_seed(c)}) == 3
     assert set(streams) == {"train", "val_closed_loop", "eval"}
     _assert_disjoint({k: _layouts(v) for k, v in streams.items()})
