@@ -79,12 +79,20 @@ def get_config(variant: str = "cpu"):
         c.collect.image_size = 56
         c.data.datasets = [("evla_sim_real6_56px", 1.0)]
         c.data.augment = False
-        c.optim.lr = 1e-3
-        c.optim.total_steps = 4000
-        c.train.steps = 4000
+        # 3,400 steps at lr 2e-3 (warmup 100) fit the 30 minutes where 4,000 at 1e-3 took 33.6;
+        # chosen on held-out episodes and validation seeds only (docs/learning.md 2.2)
+        c.optim.lr = 2e-3
+        c.optim.warmup_steps = 100
+        c.optim.total_steps = 3400
+        c.train.steps = 3400
         c.train.save_every = 1000
         c.train.eval_every = 1000
         c.eval.episodes_per_task = 8
+        # the continuous chunk, executed whole: on the validation seeds it beat AdaHorizon with the
+        # paper's thresholds (27 vs 17 of 48 episodes, this recipe). Those thresholds (0.03 / 0.06)
+        # are about 5x this arm's mean action (~0.005 per step), so AdaHorizon here executes the
+        # weaker discrete chunk almost whole (7.2 actions a call, docs/evidence.md)
+        c.eval.ensembler = "cont"
     elif variant == "gpu":
         # the `small` model (42M) at 112 px on the whole in-distribution suite, with augmentation;
         # the bare prompt as on the CPU (a shorter sequence: 116 text tokens + 64 patches + proprio)
