@@ -11,7 +11,8 @@ Options: an ensembler may carry options as name:key=value:key=value (e.g. hybrid
 --thresholds turns every adahorizon entry into one cell per threshold, evaluated in the same
 batches (per-env state rows of one compiled program). --backend=auto picks MuJoCo C on CPU hosts
 and the jitted MJX scan on accelerators. Reports (episodes.json, results.md, plots/, videos/) go
-to --out/--name (default <config.workdir>/eval/eval_<time>). --config supplies defaults from its
+to --out/--name (default <the checkpoint's run folder>/eval/eval_<time>, else
+<config.workdir>/eval/...). --config supplies defaults from its
 `eval` section (suite, episodes_per_task, num_envs, ensembler) and its workdir.
 """
 
@@ -52,7 +53,7 @@ _LAYOUT = flags.DEFINE_enum("serving_layout", "auto", ["auto", "fused", "int8", 
                             "The policy's serving layout (auto: what export.py serves, evla_jax/serving.py).")
 _MAX_STEPS = flags.DEFINE_integer("max_steps", 0, "Cap every task's episode length (0: the task's).")
 _VIDEOS = flags.DEFINE_integer("videos", 2, "Sample episodes per cell saved as gifs (first task).")
-_OUT = flags.DEFINE_string("out", None, "Folder for run folders (default <workdir>/eval).")
+_OUT = flags.DEFINE_string("out", None, "Folder for run folders (default: <the checkpoint's run folder>/eval, else <workdir>/eval).")
 _NAME = flags.DEFINE_string("name", None, "Run folder name (default eval_<time>).")
 _LIBERO = flags.DEFINE_string("libero_suites", "libero_spatial", "LIBERO suites (benchmark=libero).")
 _TRIALS = flags.DEFINE_integer("trials", 50, "LIBERO trials per task.")
@@ -83,8 +84,14 @@ def main(argv):
     del argv
     cfg = _CONFIG.value
     ev = cfg.get("eval", {}) if cfg is not None else {}
-    workdir = cfg.workdir if cfg is not None else "runs/eval"
     ckpt = _CKPT.value or (cfg.workdir if cfg is not None else None)
+    # the reports go beside the policy they evaluate: the checkpoint's run folder (its workdir, also
+    # when --checkpoint names its checkpoints/ folder), else the config's workdir, else runs/eval
+    if _CKPT.value and _POLICY.value == "vla":
+        run_dir = os.path.normpath(_CKPT.value)
+        workdir = os.path.dirname(run_dir) if os.path.basename(run_dir) == "checkpoints" else run_dir
+    else:
+        workdir = cfg.workdir if cfg is not None else "runs/eval"
     out = _OUT.value or os.path.join(workdir, "eval")
     seeds = [int(s) for s in _SEEDS.value.split(",") if s.strip()]
     if ckpt and (_POLICY.value == "vla" or _BENCH.value == "libero") and not os.path.isdir(ckpt):

@@ -11,12 +11,12 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 CHILD = r'''
-import json, sys
+import json, sys, types
 run_config = json.loads(sys.argv[2])
 sys.argv = ["eval.py", "--checkpoint=" + sys.argv[1], "--ensemblers=adahorizon"]
 import eval as E
 from absl import flags
-from evla_jax.evaluation import policy as P, sweep
+from evla_jax.evaluation import policy as P, report, sweep
 
 class Fake:
     pass
@@ -27,9 +27,14 @@ got = {}
 
 def fake_sweep(policy, suites, cells, **kw):
     got.update(seeds=kw["seeds"], tasks=kw["tasks"])
+    return types.SimpleNamespace(meta={}, records=[])
+
+def fake_write(out, result, name):
+    got["out"] = out
     raise SystemExit(0)
 
 sweep.run_sweep = fake_sweep
+report.write_report = fake_write
 flags.FLAGS(sys.argv)
 try:
     E.main([])
@@ -50,5 +55,6 @@ def test_checkpoint_alone_evaluates_on_the_runs_evaluation_seed_and_tasks(tmp_pa
                        capture_output=True, text=True, timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     got = json.loads(p.stdout.split("RESULT", 1)[1])
-    assert got == {"seeds": seeds, "tasks": tasks}
+    # the reports go into the evaluated run's folder, not a shared runs/eval
+    assert got == {"seeds": seeds, "tasks": tasks, "out": os.path.join(str(tmp_path), "eval")}
     assert seeds[0] != run_config["seed"]  # never the collection seed
