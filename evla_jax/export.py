@@ -375,7 +375,8 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint", required=True, help="a run workdir or its checkpoints/ folder")
     p.add_argument("--out", required=True)
     p.add_argument("--step", type=int, default=None, help="checkpoint step (default: the latest)")
-    p.add_argument("--ensembler", default="adahorizon")
+    p.add_argument("--ensembler", default=None,
+                   help="default: the one the run was evaluated with (its config's eval.ensembler), else adahorizon")
     p.add_argument("--ensembler-config", default="{}", help='JSON options, e.g. \'{"threshold": 0.03}\'')
     p.add_argument("--dataset", default=None, help="which dataset's statistics (OpenVLA's unnorm_key)")
     p.add_argument("--action-mode", choices=("delta", "absolute"), default=None)
@@ -404,8 +405,9 @@ def main(argv=None) -> int:
     if crop is None:
         crop = 0.9 if cfg.get("data", {}).get("augment", False) else 1.0
     tokenizer = a.tokenizer or cfg.get("model", {}).get("tokenizer")
+    ensembler = a.ensembler or (cfg.get("eval") or {}).get("ensembler") or "adahorizon"
     out = export_policy(graphdef, params, mcfg, meta["dataset_statistics"], tokenizer, a.out,
-                        ensembler=a.ensembler, ensembler_config=json.loads(a.ensembler_config),
+                        ensembler=ensembler, ensembler_config=json.loads(a.ensembler_config),
                         dataset=a.dataset, action_mode=a.action_mode, input_image_size=a.input_size,
                         center_crop_scale=crop, platforms=tuple(a.platforms.split(",")),
                         overwrite=a.overwrite, serving_layout=a.serving_layout,

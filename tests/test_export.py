@@ -321,3 +321,23 @@ def test_cli_crop_default_follows_the_run(monkeypatch, tmp_path, augment, flag, 
     ((args, kw),) = calls
     assert kw["center_crop_scale"] == want and kw["source"] == {"checkpoint": "/run/checkpoints", "step": 7}
     assert args[:3] == ("graphdef", "params", "mcfg")
+
+
+@pytest.mark.parametrize("eval_section,flag,want", [({"ensembler": "cont"}, [], "cont"), ({}, [], "adahorizon"),
+                                                    (None, [], "adahorizon"),
+                                                    ({"ensembler": "cont"}, ["--ensembler", "ar"], "ar")])
+def test_cli_ensembler_default_is_the_one_the_run_was_evaluated_with(monkeypatch, tmp_path, eval_section, flag, want):
+    """The artifact executes chunks the way the run's own evaluation did (config eval.ensembler),
+    unless --ensembler says otherwise; a run that never named one gets AdaHorizon."""
+    config = {"model": {"tokenizer": None}, "data": {}}
+    if eval_section is not None:
+        config["eval"] = eval_section
+    meta = {"config": config, "dataset_statistics": _stats(), "directory": "/run/checkpoints", "step": 7}
+    from evla_jax.training import checkpoints
+
+    monkeypatch.setattr(checkpoints, "restore_policy", lambda *a, **k: ("mcfg", "graphdef", "params", meta))
+    calls = []
+    monkeypatch.setattr(E, "export_policy", lambda *a, **k: calls.append((a, k)) or k.get("out", "out"))
+    assert E.main(["--checkpoint", str(tmp_path), "--out", "/tmp/never-written", "--platforms", "cpu"] + flag) == 0
+    ((_, kw),) = calls
+    assert kw["ensembler"] == want
