@@ -304,13 +304,9 @@ def test_cli_exports_a_training_checkpoint(tmp_path):
     assert step.actions.shape == (8, 7) and 4 <= step.horizon <= 8 and np.all(np.isfinite(step.actions))
 
 
-@pytest.mark.parametrize("augment,flag,want", [(True, [], 0.9), (False, [], 1.0), (True, ["--center-crop", "0.8"], 0.8),
-                                               (None, [], 1.0)])
-def test_cli_crop_default_follows_the_run(monkeypatch, tmp_path, augment, flag, want):
-    """CI's slice of the slow test above: `python -m evla_jax.export` crops 0.9 of the area when the
-    run trained with crop augmentation (config data.augment), 1.0 when it did not (or never said),
-    and --center-crop overrides both. The checkpoint and the export itself are stubbed."""
-    config = {"model": {"tokenizer": None}, "data": {} if augment is None else {"augment": augment}}
+def _export_cli_with_stubs(monkeypatch, tmp_path, config: dict, flag: list):
+    """`python -m evla_jax.export` on a stubbed checkpoint whose saved config is `config`, with the
+    export itself stubbed: returns the (args, kwargs) export_policy was called with."""
     meta = {"config": config, "dataset_statistics": _stats(), "directory": "/run/checkpoints", "step": 7}
     from evla_jax.training import checkpoints
 
@@ -319,6 +315,17 @@ def test_cli_crop_default_follows_the_run(monkeypatch, tmp_path, augment, flag, 
     monkeypatch.setattr(E, "export_policy", lambda *a, **k: calls.append((a, k)) or k.get("out", "out"))
     assert E.main(["--checkpoint", str(tmp_path), "--out", "/tmp/never-written", "--platforms", "cpu"] + flag) == 0
     ((args, kw),) = calls
+    return args, kw
+
+
+@pytest.mark.parametrize("augment,flag,want", [(True, [], 0.9), (False, [], 1.0), (True, ["--center-crop", "0.8"], 0.8),
+                                               (None, [], 1.0)])
+def test_cli_crop_default_follows_the_run(monkeypatch, tmp_path, augment, flag, want):
+    """CI's slice of the slow test above: `python -m evla_jax.export` crops 0.9 of the area when the
+    run trained with crop augmentation (config data.augment), 1.0 when it did not (or never said),
+    and --center-crop overrides both. The checkpoint and the export itself are stubbed."""
+    config = {"model": {"tokenizer": None}, "data": {} if augment is None else {"augment": augment}}
+    args, kw = _export_cli_with_stubs(monkeypatch, tmp_path, config, flag)
     assert kw["center_crop_scale"] == want and kw["source"] == {"checkpoint": "/run/checkpoints", "step": 7}
     assert args[:3] == ("graphdef", "params", "mcfg")
 
@@ -332,12 +339,5 @@ def test_cli_ensembler_default_is_the_one_the_run_was_evaluated_with(monkeypatch
     config = {"model": {"tokenizer": None}, "data": {}}
     if eval_section is not None:
         config["eval"] = eval_section
-    meta = {"config": config, "dataset_statistics": _stats(), "directory": "/run/checkpoints", "step": 7}
-    from evla_jax.training import checkpoints
-
-    monkeypatch.setattr(checkpoints, "restore_policy", lambda *a, **k: ("mcfg", "graphdef", "params", meta))
-    calls = []
-    monkeypatch.setattr(E, "export_policy", lambda *a, **k: calls.append((a, k)) or k.get("out", "out"))
-    assert E.main(["--checkpoint", str(tmp_path), "--out", "/tmp/never-written", "--platforms", "cpu"] + flag) == 0
-    ((_, kw),) = calls
+    _, kw = _export_cli_with_stubs(monkeypatch, tmp_path, config, flag)
     assert kw["ensembler"] == want
