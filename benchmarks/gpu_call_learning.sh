@@ -13,12 +13,12 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 mkdir -p "$OUT/cpu" "$OUT/gpu"
 A_S=${A_S:-500}; B_S=${B_S:-540}
 A_VARIANTS=${A_VARIANTS:-"default: ; \
-lr2e3: optim.lr=2e-3 optim.warmup_steps=100 ; \
 noproprio: model.overrides.use_proprio=False ; \
+bs32: train.batch_size=32 ; \
 steps8k: train.steps=8000 optim.total_steps=8000 train.time_budget_s=120"}
 B_VARIANTS=${B_VARIANTS:-"small: train.steps=6000 optim.total_steps=6000 train.time_budget_s=190 train.eval_every=1500 train.eval_episodes=2"}
 timeout $((A_S + 10)) python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 46 \
-  --val_episodes 3 --eval_episodes 8 --eval_num_envs 48 --num_envs 48 --total_s $A_S --backend cpu \
+  --val_episodes 3 --eval_episodes ${A_EVAL:-12} --eval_num_envs 72 --num_envs 48 --total_s $A_S --backend cpu \
   --variants "$A_VARIANTS" > "$OUT/a.log" 2>&1 &
 timeout $((B_S + 10)) python benchmarks/learning_sweep.py --out "$OUT/gpu" --work /tmp/lw_gpu --base gpu --episodes 150 \
   --collect_s 100 --val_episodes 3 --eval_episodes 2 --final_eval_episodes 50 --eval_num_envs 50 --num_envs 50 \

@@ -182,6 +182,7 @@ def main(argv=None):
                                   "episodes": sum(x["episodes"] for x in r["per_cell"].values()),
                                   "seconds": round(time.monotonic() - t1, 1)}
             row["per_task"] = per_task_counts(r["records"])
+            write_json(path, results)  # a call cut short in the final evaluation keeps the check
             if a.final_eval_episodes > 0:
                 t2 = time.monotonic()
                 r = evaluate(policy, c.eval.suite, c.eval.ensembler, a.final_eval_episodes, a.eval_num_envs,
