@@ -13,8 +13,8 @@ export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 mkdir -p "$OUT/cpu" "$OUT/gpu"
 A_S=${A_S:-500}; B_S=${B_S:-540}
 A_VARIANTS=${A_VARIANTS:-"default: ; \
-noproprio: model.overrides.use_proprio=False ; \
-bs32: train.batch_size=32 ; \
+wp1: model.overrides.waypoint_head=True loss.waypoint_weight=1.0 ; \
+wp3: model.overrides.waypoint_head=True loss.waypoint_weight=3.0 ; \
 steps8k: train.steps=8000 optim.total_steps=8000 train.time_budget_s=120"}
 B_VARIANTS=${B_VARIANTS:-"small: train.steps=6000 optim.total_steps=6000 train.time_budget_s=190 train.eval_every=1500 train.eval_episodes=2"}
 timeout $((A_S + 10)) python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 46 \

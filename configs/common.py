@@ -32,6 +32,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.loss.ce_weight = 1.0
     c.loss.include_stop_token = True
     c.loss.mask_padded_actions = False
+    c.loss.waypoint_weight = 0.0  # > 0 with model.overrides.waypoint_head=True: the auxiliary waypoint term
 
     c.optim = ml_collections.ConfigDict()
     c.optim.lr = 5e-4

@@ -170,7 +170,8 @@ class PolicyTransform:
     # -- training -------------------------------------------------------------------------------
     def train_batch(self, batch: dict, rng) -> Tuple[Observation, dict]:
         """Loader batch -> (Observation, targets: actions "B K D" normalized float32, action_ids
-        "B K D" int32, pad_mask "B K" bool). Augments on the default device."""
+        "B K D" int32, pad_mask "B K" bool, waypoint "B 3" when the batch has one). Augments on the
+        default device."""
         return self._batch(batch, rng, self.augment)
 
     def eval_batch(self, batch: dict) -> Tuple[Observation, dict]:
@@ -198,7 +199,16 @@ class PolicyTransform:
                           wrist_image=out["wrist_image"], proprio=out["proprio"])
         targets = {"actions": out["actions"], "action_ids": out["action_ids"],
                    "pad_mask": jnp.asarray(batch["pad_mask"], dtype=bool)}
+        if "waypoint" in batch:  # the auxiliary target, in the normalized proprio's units
+            targets["waypoint"] = self._waypoint_units(batch["waypoint"], ds_idx)
         return obs, targets
+
+    def _waypoint_units(self, waypoint, ds_idx):
+        """Waypoint offsets "B 3" (raw proprio units) -> the normalized proprio's scale, 2 / (q99 - q01)
+        of each dataset's first three proprio dims (BOUNDS_Q99 maps that range to [-1, 1])."""
+        st = self._st
+        span = (st["p_q99"] - st["p_q01"])[jnp.asarray(ds_idx), :3]
+        return jnp.asarray(waypoint, jnp.float32) * 2.0 / jnp.maximum(span, 1e-6)
 
     # -- inference ------------------------------------------------------------------------------
     def _images(self, images, what: str):

@@ -14,6 +14,8 @@ Batch (B = batch_size // host_count on each host):
   proprio      "B 8" float32 raw; actions "B K 7" float32 RAW units, gripper-transformed
   pad_mask     "B K" bool, True where the chunk's step is a real step of the episode, False where
                the last action was repeated past the episode's end
+  waypoint     "B 3" float32: where the gripper next changes, relative to now (proprio units;
+               trajectory.waypoint_targets), the auxiliary target of loss.waypoint_weight
   instruction  list of B str; dataset_index, episode_id, step: "B" int32
 
 Order: trajectory transforms per episode (gripper, proprio, chunks; trajectory.py), a deterministic
@@ -166,6 +168,8 @@ class DataIterator:
             "proprio": np.stack([ep.proprio[t] for _, ep, t in picks]),
             "actions": np.stack([ep.chunks[t] for _, ep, t in picks]),
             "pad_mask": np.stack([ep.pad_mask[t] for _, ep, t in picks]),
+            "waypoint": np.stack([ep.waypoints[t] if ep.waypoints is not None else np.zeros(3, np.float32)
+                                  for _, ep, t in picks]),
             "instruction": [ep.instructions[t].decode("utf-8") for _, ep, t in picks],
             "dataset_index": np.array([k for k, _, _ in picks], np.int32),
             "episode_id": np.array([ep.episode_id for _, ep, _ in picks], np.int32),

@@ -55,6 +55,29 @@ def chunk_actions(actions: np.ndarray, chunk: int):
     return actions[idx], pad_mask
 
 
+def waypoint_targets(actions: np.ndarray, proprio: np.ndarray) -> np.ndarray:
+    """The next gripper waypoint of every step, relative to the gripper now ("T 3", proprio units).
+
+    For step t: s = the first later step whose gripper command (the action's last dim, gripper-
+    transformed: >= 0.5 open) differs from step t's, or the last step if none; the target is
+    proprio[s, :3] - proprio[t, :3], where the arm will be when it next closes or opens the gripper
+    (a pick: the object before the grasp, the place point after it). proprio[:, :3] is the
+    end-effector position in every dataset of datasets.py (the sim, LIBERO, the arm). A training-only
+    auxiliary target (loss.waypoint_weight): it asks the towers where the object is, in the units the
+    approach needs, a stronger signal than the ~5 mm steps of the action chunk.
+    """
+    actions = np.asarray(actions, np.float32)
+    pos = np.asarray(proprio, np.float32)[:, :3]
+    t_len = actions.shape[0]
+    if pos.shape[0] != t_len:
+        raise ValueError(f"{pos.shape[0]} proprio rows for {t_len} actions")
+    is_open = actions[:, -1] >= 0.5
+    nxt = np.full(t_len, t_len - 1, np.int64)
+    for t in range(t_len - 2, -1, -1):  # the step after t where the command flips, else nxt[t + 1]
+        nxt[t] = t + 1 if is_open[t + 1] != is_open[t] else nxt[t + 1]
+    return (pos[nxt] - pos).astype(np.float32)
+
+
 @dataclasses.dataclass
 class Episode:
     """One standardized episode: per-step arrays plus each step's stored image (encoded bytes
@@ -68,6 +91,7 @@ class Episode:
     images: List  # T stored images (bytes or uint8 arrays)
     wrist_images: Optional[List]
     episode_id: int
+    waypoints: Optional[np.ndarray] = None  # "T 3" float32 (waypoint_targets)
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
@@ -105,4 +129,5 @@ def standardize(spec: DatasetSpec, raw: dict, chunk: int, episode_id: int, wrist
         images=list(images),
         wrist_images=None if wrist_images is None else list(wrist_images),
         episode_id=episode_id,
+        waypoints=waypoint_targets(actions, proprio),
     )

@@ -145,6 +145,9 @@ class ModelConfig:
     proprio_dim: int = 8
     use_wrist: bool = False
     use_film: bool = False
+    # training-only auxiliary head: the next gripper waypoint relative to the gripper, "B 3", from the
+    # mean of the action slots' states (loss.waypoint_weight; data/trajectory.py waypoint_targets)
+    waypoint_head: bool = False
 
     def __post_init__(self):
         def bad(msg):

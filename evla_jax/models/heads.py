@@ -8,7 +8,7 @@ Trained in full (no LoRA), parameters float32, matmuls in the compute dtype, nor
 LayerNorm eps 1e-5 (PyTorch default, set explicitly). The discrete head is the LM head itself
 (llama.py). Names vs OFT (action_head.model.*): layer_norm1, fc1, mlp_resnet_blocks.i.ffn.0 (LN)
 -> mlp_resnet_blocks[i].norm, ffn.1 (Linear) -> mlp_resnet_blocks[i].fc, layer_norm2, fc2;
-kernels are the transposes of PyTorch's weights.
+kernels are the transposes of PyTorch's weights. WaypointHead: the training-only auxiliary head.
 """
 
 from __future__ import annotations
@@ -50,3 +50,18 @@ class L1RegressionActionHead(nnx.Module):
         for block in self.mlp_resnet_blocks:
             x = block(x)
         return self.fc2(self.layer_norm2(x)).astype(jnp.float32)
+
+
+class WaypointHead(nnx.Module):
+    """Training-only auxiliary head (cfg.waypoint_head): the mean of the K*D action slots' states ->
+    LayerNorm -> Linear(d -> 3), the next gripper waypoint relative to the gripper ("B 3" float32,
+    normalized proprio units). Not part of OFT; policies ignore it."""
+
+    def __init__(self, cfg, *, init: layers.ParamInit):
+        self.norm = layers.LayerNorm(cfg.llm_width, init=init, eps=cfg.head_norm_eps, dtype=cfg.dtype,
+                                     param_dtype="float32")
+        self.fc = Linear(cfg.llm_width, 3, init=init, dtype=cfg.dtype, param_dtype="float32", kernel_init="torch")
+
+    def __call__(self, hidden):
+        """hidden "B K*D d" -> "B 3" float32."""
+        return self.fc(self.norm(jnp.mean(hidden.astype(jnp.float32), axis=1).astype(hidden.dtype))).astype(jnp.float32)

@@ -15,7 +15,7 @@ The continuous L1 head reads the same K*D states.
     forward(graphdef, state, obs) / predict(graphdef, state, obs): pure versions for jax.jit.
 
 Top-level attribute names follow OpenVLA / OFT: vision_backbone, projector, language_model,
-action_head, proprio_projector. This file must not know about losses, optimizers or data.
+action_head, proprio_projector (and, off by default, the training-only waypoint_head). This file must not know about losses, optimizers or data.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ import numpy as np
 from flax import nnx
 
 from evla_jax.actions import bins
-from evla_jax.models.heads import L1RegressionActionHead
+from evla_jax.models.heads import L1RegressionActionHead, WaypointHead
 from evla_jax.models.layers import ParamInit
 from evla_jax.models.llama import LlamaModel
 from evla_jax.models.projector import FusedMLPProjector, ProprioProjector
@@ -44,11 +44,13 @@ class ForwardOutput:
     hidden: None, or (return_hidden=True) a dict of intermediates:
       vision_features "B N Dv", projected "B P d", llm_inputs "B S d", llm_layers "depth B S d"
       (each decoder layer's output), llm_final "B S d" (after the final norm), readout "B K*D+1 d",
-      readout_index "B K*D+1" (sequence indices read), plus per-tower features/blocks."""
+      readout_index "B K*D+1" (sequence indices read), plus per-tower features/blocks.
+    waypoint: the auxiliary head's "B 3" (cfg.waypoint_head) in normalized proprio units, else None."""
 
     logits: Any
     cont_actions: Any
     hidden: dict | None = None
+    waypoint: Any = None  # "B 3" float32 with cfg.waypoint_head, else None
 
 
 def _concrete(x) -> bool:
@@ -65,6 +67,8 @@ class VLA(nnx.Module):
         self.proprio_projector = ProprioProjector(cfg, init=init) if cfg.use_proprio else None
         self.language_model = LlamaModel(cfg, init=init)
         self.action_head = L1RegressionActionHead(cfg, init=init)
+        if cfg.waypoint_head:
+            self.waypoint_head = WaypointHead(cfg, init=init)
 
     # ------------------------------------------------------------------ checks
     def _check(self, obs: Observation):
@@ -128,12 +132,13 @@ class VLA(nnx.Module):
         g = jnp.take_along_axis(h, idx[..., None], axis=1)  # "B K*D+1 d"
         logits = lm.logits(g)
         cont = self.action_head(g[:, :n_act])
+        waypoint = self.waypoint_head(g[:, :n_act]) if cfg.waypoint_head else None
 
         hidden = None
         if return_hidden:
             hidden = dict(vision_features=vis, projected=patches, llm_inputs=seq, llm_layers=per_layer,
                           llm_final=h, readout=g, readout_index=idx, **vis_extra)
-        return ForwardOutput(logits=logits, cont_actions=cont, hidden=hidden)
+        return ForwardOutput(logits=logits, cont_actions=cont, hidden=hidden, waypoint=waypoint)
 
     def predict(self, obs: Observation) -> PolicyOutput:
         return policy_from_forward(self(obs), self.cfg)

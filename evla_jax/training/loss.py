@@ -2,6 +2,7 @@
 token) plus lambda times the L1 error of the continuous head, both on NORMALIZED actions.
 
   L = CE(logits[:, :K*D+1], [action ids..., </s>]) + lambda * mean |cont - a|
+      (+ waypoint_weight * mean |waypoint - target|: an optional auxiliary term, off by default)
 
 OpenVLA-OFT trains L1 alone; the joint objective is the paper's point (lambda = 1).
 Pure function of model outputs and targets; knows nothing of optimizers or data loading.
@@ -23,10 +24,11 @@ class LossConfig:
     ce_weight: float = 1.0  # 0 gives OpenVLA-OFT's L1-only objective
     include_stop_token: bool = True
     mask_padded_actions: bool = False  # OFT trains on the clamped past-the-end steps; Octo masks them
+    waypoint_weight: float = 0.0  # > 0: + weight * mean |waypoint - target| (model.waypoint_head)
 
 
 def action_loss(logits, cont_actions, action_ids, actions, pad_mask, eos_id: int, vocab_size: int,
-                config: LossConfig = LossConfig()):
+                config: LossConfig = LossConfig(), waypoint=None, waypoint_target=None):
     """Loss and metrics of one batch.
 
     logits:       "B K*D+1 V" float32, shifted (position i predicts action token i; the last predicts </s>)
@@ -34,6 +36,8 @@ def action_loss(logits, cont_actions, action_ids, actions, pad_mask, eos_id: int
     action_ids:   "B K D" int32 target ids (bins.encode of the normalized actions)
     actions:      "B K D" float32 normalized target actions
     pad_mask:     "B K" bool, True for real future steps, False past the episode end (clamped copies)
+    waypoint, waypoint_target: "B 3" the auxiliary head's output and its target (normalized proprio
+                  units, transforms.PolicyTransform); both needed when config.waypoint_weight > 0
     """
     b, k, d = actions.shape
     if logits.shape[1] != k * d + 1:
@@ -56,6 +60,14 @@ def action_loss(logits, cont_actions, action_ids, actions, pad_mask, eos_id: int
     l1_per_dim = jnp.sum(err * ew, axis=(0, 1)) / jnp.maximum(jnp.sum(ew), 1.0)
 
     loss = config.ce_weight * ce + config.l1_weight * l1
+    extra = {}
+    if config.waypoint_weight > 0:
+        if waypoint is None or waypoint_target is None:
+            raise ValueError("loss.waypoint_weight > 0 needs the model's waypoint head (model.waypoint_head=True) "
+                             "and the batch's waypoint target (data/trajectory.py waypoint_targets)")
+        wl1 = jnp.mean(jnp.abs(waypoint.astype(jnp.float32) - waypoint_target.astype(jnp.float32)))
+        loss = loss + config.waypoint_weight * wl1
+        extra["waypoint_l1"] = wl1
 
     pred = jnp.argmax(logits[:, : k * d], axis=-1)
     tgt = targets[:, : k * d]
@@ -70,5 +82,6 @@ def action_loss(logits, cont_actions, action_ids, actions, pad_mask, eos_id: int
         "token_accuracy": token_acc,
         "disc_l1": disc_l1,
         **{f"l1_dim{i}": l1_per_dim[i] for i in range(d)},
+        **extra,
     }
     return loss, metrics

@@ -50,7 +50,8 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, *,
     own shardings and donation.
 
     `preprocess(obs, rng) -> obs` runs inside the step (on-device augmentation).
-    targets: dict(actions "B K D" normalized, action_ids "B K D", pad_mask "B K").
+    targets: dict(actions "B K D" normalized, action_ids "B K D", pad_mask "B K"; waypoint "B 3"
+    for the auxiliary term).
     """
 
     def loss_fn(trainable, frozen, obs, targets):
@@ -58,7 +59,7 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, *,
         out = model(obs)
         return action_loss(out.logits, out.cont_actions, targets["action_ids"], targets["actions"],
                            targets["pad_mask"], eos_id=eos_id, vocab_size=vocab_size,
-                           config=loss_config)
+                           config=loss_config, waypoint=out.waypoint, waypoint_target=targets.get("waypoint"))
 
     def step(state: TrainState, obs, targets):
         rng = jax.random.fold_in(state.rng, state.step)
@@ -82,7 +83,8 @@ def make_eval_step(graphdef: nnx.GraphDef, *, eos_id: int, vocab_size: int,
         out = model(obs)
         _, metrics = action_loss(out.logits, out.cont_actions, targets["action_ids"],
                                  targets["actions"], targets["pad_mask"], eos_id=eos_id,
-                                 vocab_size=vocab_size, config=loss_config)
+                                 vocab_size=vocab_size, config=loss_config, waypoint=out.waypoint,
+                                 waypoint_target=targets.get("waypoint"))
         return metrics
 
     return step

@@ -147,6 +147,8 @@ class FakeSource:
             "action_ids": np.asarray(self._bins.encode(actions, self.mcfg.vocab_size)),
             "pad_mask": np.ones((self.batch_size, k), bool),
         }
+        if getattr(self.mcfg, "waypoint_head", False):
+            targets["waypoint"] = rng.uniform(-1, 1, size=(self.batch_size, 3)).astype(np.float32)
         return jax.tree_util.tree_map(np.asarray, obs), targets
 
     def state(self) -> dict:

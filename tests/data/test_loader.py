@@ -29,6 +29,14 @@ def _expected_chunk(truth_action, t, k):
     return a[idx], t + np.arange(k) < len(a)
 
 
+def _expected_waypoint(truth, t):
+    """Brute force: the state's xyz at the first later step whose gripper (after the LIBERO
+    transform, >= 0.5 open) differs from step t's, else at the last step, minus step t's."""
+    g = libero_gripper(truth["action"])[:, 6] >= 0.5
+    s = next((u for u in range(t + 1, len(g)) if g[u] != g[t]), len(g) - 1)
+    return truth["state"][s, :3] - truth["state"][t, :3]
+
+
 def test_one_epoch_chunks_masks_images(fake_libero):
     it = make_dataset(LIBERO, fake_libero.data_dir, batch_size=2, chunk=8, seed=3, image_size=64,
                       shuffle_buffer=16, wrist=True, num_epochs=1)
@@ -42,6 +50,7 @@ def test_one_epoch_chunks_masks_images(fake_libero):
             np.testing.assert_array_equal(b["actions"][i], want)
             np.testing.assert_array_equal(b["pad_mask"][i], mask)
             np.testing.assert_array_equal(b["proprio"][i], truth["state"][t])
+            np.testing.assert_allclose(b["waypoint"][i], _expected_waypoint(truth, t), atol=1e-6)
             assert abs(b["image"][i, ..., 0].mean() - frame_code(e, t)) < 3
             assert abs(b["wrist_image"][i, ..., 0].mean() - (255 - frame_code(e, t))) < 3
             assert b["instruction"][i] == truth["instruction"]

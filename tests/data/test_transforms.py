@@ -62,6 +62,20 @@ def test_train_batch_targets_match_formula(setup):
     assert not np.allclose(obs.image, obs2.image)
 
 
+def test_waypoint_target_in_proprio_units(setup):
+    """The loader's waypoint offsets (raw proprio units) reach the targets scaled as the proprio is
+    normalized: BOUNDS_Q99 maps [q01, q99] to [-1, 1], so an offset scales by 2 / (q99 - q01)."""
+    tr, stats, batch = setup
+    assert batch["waypoint"].shape == (8, 3) and np.abs(batch["waypoint"]).max() > 0
+    _, tgt = tr.eval_batch(batch)
+    for i, d in enumerate(batch["dataset_index"]):
+        p = stats[d].proprio
+        want = batch["waypoint"][i] * 2.0 / (np.asarray(p.q99)[:3] - np.asarray(p.q01)[:3])
+        np.testing.assert_allclose(np.asarray(tgt["waypoint"][i]), want, rtol=1e-5)
+    no_wp = {k: v for k, v in batch.items() if k != "waypoint"}
+    assert "waypoint" not in tr.eval_batch(no_wp)[1]
+
+
 def test_unnormalize_inverts_inside_the_bounds(setup):
     tr, stats, batch = setup
     s = stats[0].action
