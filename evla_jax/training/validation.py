@@ -11,6 +11,9 @@ around zero. So validation measures, on expert episodes that were never trained 
                 that ignores its observation cannot do better than this
   val_l1_ratio  val_l1 / val_l1_const: 1.0 = has learned nothing beyond the mean, 0 = perfect
   val_corr      mean over dimensions of corr(predicted first action, target first action)
+  val_waypoint_l1 / val_waypoint_const / val_waypoint_ratio   with model.waypoint_head: the
+                auxiliary head's mean |error| against its target (normalized proprio units), the best
+                constant's (per-dimension median) and their ratio: does the head find the object?
 
 Images go through the shared transform's INFERENCE path (the eval centre crop, no augmentation),
 exactly what a restored policy sees. Closed-loop success is not computed here (that needs the
@@ -49,9 +52,13 @@ class OpenLoopValidator:
             out = nnx.merge(graphdef, trainable, frozen)(obs)
             ids = jnp.argmax(out.logits[:, :n_act, lo:vocab], axis=-1) + lo
             b, k, d = out.cont_actions.shape
-            return out.cont_actions.astype(jnp.float32), ids.reshape(b, k, d).astype(jnp.int32)
+            wp = out.waypoint if out.waypoint is not None else jnp.zeros((b, 3), jnp.float32)
+            return out.cont_actions.astype(jnp.float32), ids.reshape(b, k, d).astype(jnp.int32), wp
 
         self._run = jax.jit(run)
+        self.waypoints = None
+        if getattr(model_config, "waypoint_head", False) and all("waypoint" in tg for _, tg in self.prepared):
+            self.waypoints = np.concatenate([np.asarray(tg["waypoint"]) for _, tg in self.prepared])
         t = np.concatenate([np.asarray(tg["actions"]) for _, tg in self.prepared])  # "N K D"
         self.targets = t
         self.target_ids = np.concatenate([np.asarray(tg["action_ids"]) for _, tg in self.prepared])
@@ -62,17 +69,26 @@ class OpenLoopValidator:
     def num_examples(self) -> int:
         return int(self.targets.shape[0])
 
-    def predict(self, trainable, frozen) -> tuple[np.ndarray, np.ndarray]:
-        cont, ids = [], []
+    def predict(self, trainable, frozen, waypoints: bool = False):
+        """(cont "N K D", ids "N K D"), plus the waypoint head's "N 3" with waypoints=True."""
+        cont, ids, wps = [], [], []
         for obs, _ in self.prepared:
-            c, i = self._run(trainable, frozen, obs)
+            c, i, w = self._run(trainable, frozen, obs)
             cont.append(np.asarray(c))
             ids.append(np.asarray(i))
-        return np.concatenate(cont), np.concatenate(ids)
+            wps.append(np.asarray(w))
+        out = (np.concatenate(cont), np.concatenate(ids))
+        return out + (np.concatenate(wps),) if waypoints else out
 
     def __call__(self, trainable, frozen) -> dict[str, float]:
-        cont, ids = self.predict(trainable, frozen)
-        return open_loop_metrics(cont, ids, self.targets, self.target_ids, self.const, self.vocab)
+        cont, ids, wp = self.predict(trainable, frozen, waypoints=True)
+        m = open_loop_metrics(cont, ids, self.targets, self.target_ids, self.const, self.vocab)
+        if self.waypoints is not None:
+            t = np.asarray(self.waypoints, np.float64)
+            err = float(np.abs(wp - t).mean())
+            const = float(np.abs(np.median(t, axis=0) - t).mean())
+            m.update(val_waypoint_l1=err, val_waypoint_const=const, val_waypoint_ratio=err / max(const, 1e-12))
+        return m
 
 
 def open_loop_metrics(cont: np.ndarray, ids: np.ndarray, targets: np.ndarray, target_ids: np.ndarray,

@@ -75,3 +75,24 @@ def test_waypoint_head_learns_through_the_train_step(tmp_path):
         state, m = built.step_fn(state, obs, targets)
     assert float(m["waypoint_l1"]) < 0.25 * float(first["waypoint_l1"]), (first["waypoint_l1"], m["waypoint_l1"])
     assert np.isfinite(float(m["loss"]))
+
+
+def test_held_out_validation_reports_the_waypoint_head(tmp_path):
+    """train_from_config with the head on: the held-out rows carry val_waypoint_* with the ratio
+    l1 / const, and the constant is the per-dimension median's error on the held-out targets."""
+    from evla_jax.training.pipeline import train_from_config
+    from tests.training.test_memory_source import config_and_episodes
+
+    c, ds, _ = config_and_episodes(tmp_path / "run")
+    with c.model.overrides.unlocked():
+        c.model.overrides.waypoint_head = True
+    c.loss.waypoint_weight = 1.0
+    c.train.val_every = 1
+    out = train_from_config(c, log=lambda s: None, memory={ds.name: ds, "__val__": ds}, progress=False)
+    vals = [h for h in out["train"]["history"] if h.get("kind") == "val"]
+    assert vals, "no held-out validation rows"
+    v = vals[-1]
+    assert 0 < v["val_waypoint_const"] and np.isfinite(v["val_waypoint_l1"])
+    np.testing.assert_allclose(v["val_waypoint_ratio"], v["val_waypoint_l1"] / v["val_waypoint_const"], rtol=1e-6)
+    train_rows = [h for h in out["train"]["history"] if h.get("kind", "train") == "train"]
+    assert all("waypoint_l1" in h for h in train_rows)
