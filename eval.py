@@ -122,6 +122,8 @@ def main(argv):
         policy = P.ExpertPolicy() if _POLICY.value == "expert" else P.ZeroPolicy()
     # without --config, the checkpoint's own saved config says the run's seeds and tasks
     run_cfg = cfg if cfg is not None else getattr(policy, "run_config", None)
+    if cfg is None and isinstance(run_cfg, dict):  # ... and its evaluation settings (episodes, envs, backend)
+        ev = run_cfg.get("eval") or {}
     if not seeds:
         seeds = [eval_seed(run_cfg)]
     suites = _SUITES.value or ev.get("suite", "in_distribution")
