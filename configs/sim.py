@@ -88,11 +88,12 @@ def get_config(variant: str = "cpu"):
         c.train.save_every = 1000
         c.train.eval_every = 1000
         c.eval.episodes_per_task = 8
-        # the continuous chunk, executed whole: on the validation seeds it beat AdaHorizon with the
-        # paper's thresholds (27 vs 17 of 48 episodes, this recipe). Those thresholds (0.03 / 0.06)
-        # are about 5x this arm's mean action (~0.005 per step), so AdaHorizon here executes the
-        # weaker discrete chunk almost whole (7.2 actions a call, docs/evidence.md)
-        c.eval.ensembler = "cont"
+        # ACT's temporal ensembling (a policy call every step, the overlapping chunks' continuous
+        # actions averaged, weights exp(-0.01 i), i = 0 the oldest): on the validation seeds 80 of 144 episodes
+        # against 74 for the continuous chunk executed whole and 79 for CogACT (docs/learning.md
+        # 2.3). AdaHorizon with the paper's thresholds (0.03 / 0.06, about 5x this arm's mean action
+        # of ~0.005 per step) executes the weaker discrete chunk almost whole (docs/evidence.md)
+        c.eval.ensembler = "act_temporal"
     elif variant == "gpu":
         # the `small` model (42M) at 112 px on the whole in-distribution suite, with augmentation;
         # the bare prompt as on the CPU (a shorter sequence: 116 text tokens + 64 patches + proprio)
