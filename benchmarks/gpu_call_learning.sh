@@ -20,9 +20,9 @@ B_VARIANTS=${B_VARIANTS:-"small: train.steps=6000 optim.total_steps=6000 train.t
 [ "$A_S" -gt 0 ] && timeout $((A_S + 10)) python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 46 \
   --val_episodes 3 --eval_episodes ${A_EVAL:-12} --eval_num_envs 72 --num_envs 48 --total_s $A_S --backend cpu \
   --variants "$A_VARIANTS" > "$OUT/a.log" 2>&1 &
-timeout $((B_S + 10)) python benchmarks/learning_sweep.py --out "$OUT/gpu" --work /tmp/lw_gpu --base gpu --episodes 150 \
+[ "$B_S" -gt 0 ] && timeout $((B_S + 10)) python benchmarks/learning_sweep.py --out "$OUT/gpu" --work /tmp/lw_gpu --base gpu --episodes 150 \
   --collect_s 100 --val_episodes 3 --eval_episodes 2 --final_eval_episodes ${B_FINAL:-50} --eval_num_envs 50 --num_envs 50 \
   --total_s $B_S --backend cpu --copy_curves --variants "$B_VARIANTS" > "$OUT/b.log" 2>&1 &
 wait
 [ -f "$OUT/a.log" ] && grep -v -i "warp" "$OUT/a.log" | grep -v "^\[.*\] val at" | tail -14
-grep -v -i "warp" "$OUT/b.log" | grep -v "^\[.*\] val at" | tail -14
+[ -f "$OUT/b.log" ] && grep -v -i "warp" "$OUT/b.log" | grep -v "^\[.*\] val at" | tail -14
