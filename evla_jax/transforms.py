@@ -89,6 +89,7 @@ class PolicyTransform:
     augment: Optional[aug.AugmentConfig] = aug.AugmentConfig()
     use_wrist: bool = False
     use_proprio: bool = True
+    waypoint: bool = False  # the model's waypoint_head: emit the auxiliary target (loss.waypoint_weight)
     prompt: str = "openvla"  # the prompt layout (actions/tokenizer.py PROMPTS), the model config's
 
     def __post_init__(self):
@@ -120,7 +121,8 @@ class PolicyTransform:
             vocab_size=_get(config, ("bin_vocab_size", "base_vocab_size", "vocab_size"), "bins' vocab"),
             max_len=_get(config, ("max_tokens", "max_len", "text_len"), "token length"),
         )
-        for name, keys in (("use_wrist", ("use_wrist", "wrist_image")), ("use_proprio", ("use_proprio",))):
+        for name, keys in (("use_wrist", ("use_wrist", "wrist_image")), ("use_proprio", ("use_proprio",)),
+                           ("waypoint", ("waypoint_head",))):
             try:
                 kw[name] = bool(_get(config, keys, name))
             except AttributeError:
@@ -170,7 +172,8 @@ class PolicyTransform:
     # -- training -------------------------------------------------------------------------------
     def train_batch(self, batch: dict, rng) -> Tuple[Observation, dict]:
         """Loader batch -> (Observation, targets: actions "B K D" normalized float32, action_ids
-        "B K D" int32, pad_mask "B K" bool, waypoint "B 3" when the batch has one). Augments on the
+        "B K D" int32, pad_mask "B K" bool; waypoint "B 3" when `waypoint` is on and the batch has
+        one: without it the loss says what is missing). Augments on the
         default device."""
         return self._batch(batch, rng, self.augment)
 
@@ -199,7 +202,7 @@ class PolicyTransform:
                           wrist_image=out["wrist_image"], proprio=out["proprio"])
         targets = {"actions": out["actions"], "action_ids": out["action_ids"],
                    "pad_mask": jnp.asarray(batch["pad_mask"], dtype=bool)}
-        if "waypoint" in batch:  # the auxiliary target, in the normalized proprio's units
+        if self.waypoint and "waypoint" in batch:  # the auxiliary target, in the normalized proprio's units
             targets["waypoint"] = self._waypoint_units(batch["waypoint"], ds_idx)
         return obs, targets
 

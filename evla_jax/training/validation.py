@@ -57,7 +57,7 @@ class OpenLoopValidator:
 
         self._run = jax.jit(run)
         self.waypoints = None
-        if getattr(model_config, "waypoint_head", False) and all("waypoint" in tg for _, tg in self.prepared):
+        if all("waypoint" in tg for _, tg in self.prepared):  # the transform's waypoint (model.waypoint_head)
             self.waypoints = np.concatenate([np.asarray(tg["waypoint"]) for _, tg in self.prepared])
         t = np.concatenate([np.asarray(tg["actions"]) for _, tg in self.prepared])  # "N K D"
         self.targets = t

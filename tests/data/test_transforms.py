@@ -1,5 +1,6 @@
 """PolicyTransform: targets against the BOUNDS_Q99 formula, the eval crop, the TF-free deploy path."""
 
+import dataclasses
 import subprocess
 import sys
 
@@ -67,6 +68,8 @@ def test_waypoint_target_in_proprio_units(setup):
     normalized: BOUNDS_Q99 maps [q01, q99] to [-1, 1], so an offset scales by 2 / (q99 - q01)."""
     tr, stats, batch = setup
     assert batch["waypoint"].shape == (8, 3) and np.abs(batch["waypoint"]).max() > 0
+    assert "waypoint" not in tr.eval_batch(batch)[1]  # off (no waypoint head): no unused target on the device
+    tr = dataclasses.replace(tr, waypoint=True)
     _, tgt = tr.eval_batch(batch)
     for i, d in enumerate(batch["dataset_index"]):
         p = stats[d].proprio
