@@ -6,8 +6,8 @@ For each head ("disc": the discrete chunk executed whole, as AR does; "cont": th
 executed whole), the same episodes (keys split from --seed; the default is the VALIDATION stream's
 first seed, never the evaluation's) run in the MuJoCo C twin with the policy called every 8 steps.
 At every call it records, averaged over the envs and the chunk: |cont| and |disc| of dx, dy, dz
-(mm a step), |disc - cont|, the gripper command of each head, and the share of discrete actions
-whose translation is below 0.1 mm (the zero bin). Prints the table per head, the successes, and
+(mm a step), |disc - cont|, the gripper command of each head, the share of discrete actions
+whose translation is below 0.1 mm (the zero bin) and where the gripper is (mean eef xyz, m). Prints the table per head, the successes, and
 writes benchmarks/results/head_probe_cpu.json (machine, command, date). Measures only.
 """
 
@@ -37,7 +37,8 @@ def probe(policy, task, n: int, seed: int, head: str) -> dict:
                       "disc_mm": (np.abs(d[..., :3]).mean((0, 1)) * 1e3).round(3).tolist(),
                       "diff_mm": (np.abs(d - c)[..., :3].mean((0, 1)) * 1e3).round(3).tolist(),
                       "grip_cont": round(float(c[..., 6].mean()), 3), "grip_disc": round(float(d[..., 6].mean()), 3),
-                      "disc_zero_share": round(float((np.abs(d[..., :3]) < 1e-4).mean()), 3)})
+                      "disc_zero_share": round(float((np.abs(d[..., :3]) < 1e-4).mean()), 3),
+                      "eef_m": np.asarray(obs["proprio"][:, :3]).mean(0).round(5).tolist()})
         chunk = d if head == "disc" else c
         done = np.zeros(n, bool)
         for k in range(chunk.shape[1]):
