@@ -34,6 +34,9 @@ VARIANTS = {
                         overrides=dict(dino="mini/14", siglip="mini/14")),
     "112px-p28": dict(prompt="bare", max_tokens=116, attention_impl="matmul", host_devices=2,
                       overrides=dict(image_size=112, dino="mu/28", siglip="mu-so/28")),
+    # the decoder's layers unrolled instead of one lax.scan over stacked weights (session 8: no faster)
+    "unrolled": dict(prompt="bare", max_tokens=116, attention_impl="matmul", host_devices=2,
+                     overrides=dict(scan_layers=False)),
     "84px-p14": dict(prompt="bare", max_tokens=116, attention_impl="matmul", host_devices=2,
                      overrides=dict(image_size=84)),
 }
