@@ -7,8 +7,9 @@ executed whole), the same episodes (keys split from --seed; the default is the V
 first seed, never the evaluation's) run in the MuJoCo C twin with the policy called every 8 steps.
 At every call it records, averaged over the envs and the chunk: |cont| and |disc| of dx, dy, dz
 (mm a step), |disc - cont|, the gripper command of each head, the share of discrete actions
-whose translation is below 0.1 mm (the zero bin) and where the gripper is (mean eef xyz, m). Prints the table per head, the successes, and
-writes benchmarks/results/head_probe_cpu.json (machine, command, date). Measures only.
+whose translation is below 0.1 mm (the zero bin) and where the gripper is (mean eef xyz, m).
+Prints the table per head, the successes, and writes benchmarks/results/head_probe_cpu.json
+(machine, command, date). Measures only.
 """
 
 from __future__ import annotations
@@ -40,7 +41,6 @@ def probe(policy, task, n: int, seed: int, head: str) -> dict:
                       "disc_zero_share": round(float((np.abs(d[..., :3]) < 1e-4).mean()), 3),
                       "eef_m": np.asarray(obs["proprio"][:, :3]).mean(0).round(5).tolist()})
         chunk = d if head == "disc" else c
-        done = np.zeros(n, bool)
         for k in range(chunk.shape[1]):
             obs, done, succ = env.step(chunk[:, k])
         if done.all():
@@ -65,12 +65,15 @@ def main(argv=None):
     task = tasks.get_task(a.task)
     policy.bind([task.instruction])
     rows = [probe(policy, task, a.episodes, a.seed, h) for h in ("disc", "cont")]
+
+    def f(v):
+        return " ".join(f"{x:6.2f}" for x in v)
+
     for r in rows:
         print(f"\n{r['head']} chunk executed whole: {r['successes']}/{r['episodes']} successes")
         print(f"{'call':>4} {'|cont| dx dy dz mm':>22} {'|disc| dx dy dz mm':>22} {'|d-c| mm':>20} "
               f"{'grip c/d':>10} {'zero bin':>8}")
         for i, c in enumerate(r["calls"]):
-            f = lambda v: " ".join(f"{x:6.2f}" for x in v)
             print(f"{i:>4} {f(c['cont_mm']):>22} {f(c['disc_mm']):>22} {f(c['diff_mm']):>20} "
                   f"{c['grip_cont']:.2f}/{c['grip_disc']:.2f} {c['disc_zero_share']:>8.2f}")
     common.write_record(a.out, {**common.record_header("head_probe.py", argv), "checkpoint": a.checkpoint,
