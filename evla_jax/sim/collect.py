@@ -133,7 +133,8 @@ def precompile(tasks, num_envs: int, workers: int | None = None) -> float:
 def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bool = False,
             num_envs: int = 16, action_mode: str = "delta", seed: int = 0, order: str = "task",
             budget_s: float | None = None, nthread: int | None = None, progress: bool = True,
-            parallel_compile: bool = False, log=None, pad_batches: bool = False) -> dict:
+            parallel_compile: bool = False, log=None, pad_batches: bool = False,
+            start_jitter: float = 0.0) -> dict:
     """Run the scripted expert for `episodes` episodes of each task, in batches of num_envs, and
     hand every successful episode to `sink.add_episode(steps)` (an EpisodeWriter, a
     data.memory.MemoryDataset; None: a dry run, nothing rendered).
@@ -146,6 +147,9 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
     parallel_compile: compile every task's programs first, in parallel (`precompile`).
     pad_batches: run batches of num_envs even when fewer episodes are wanted (the extra ones are
     dropped), so programs compiled for that batch size are reused instead of compiling new ones.
+    start_jitter: 0 starts the arm at the layout's pose; s > 0 moves the start pose by up to s x
+    cpu_env.START_JITTER_RAD per joint (the gripper up to ~6 cm sideways at 1), so the arm's pose
+    at a step does not give away where the expert is heading (docs/learning.md 2.5).
     Returns {"tasks": {name: {"success", "episodes", "rate"}}, "rounds" (batches every task had),
     "seconds", "compile_s" (of precompile), "steps" (of the episodes given to the sink)}.
     """
@@ -185,7 +189,7 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
             task = tasks[ti]
             if ti not in envs:
                 envs[ti] = cpu_env.CpuEnv(task, n, image_size=image_size, wrist=wrist, render=sink is not None,
-                                          absolute=False, nthread=nthread)
+                                          absolute=False, nthread=nthread, start_jitter=start_jitter)
             key = batch_key(seed, ti, b)
             succ, eps = run_batch(envs[ti], key, action_mode, record=sink is not None)
             take = min(n, episodes - tried[ti])

@@ -9,6 +9,7 @@ Not jittable (it is a Python object holding numpy state); it knows nothing of mo
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Dict, Optional
 
@@ -38,6 +39,21 @@ def _task_fns():
     return reset, post, ex_init, ex_act
 
 
+# the arm's start pose moved by start_jitter x these (rad, per arm joint: base yaw, shoulder, elbow,
+# wrist pitch / roll / yaw): at jitter 1 the gripper starts up to ~6 cm sideways and ~3 cm off in
+# reach and height from the home pose, still above the board
+START_JITTER_RAD = (0.3, 0.12, 0.12, 0.0, 0.0, 0.0)
+
+
+@functools.partial(jax.jit, static_argnums=(3,))
+def _jitter_start(qpos0, keys, scale, arm_qadr):
+    """The layouts' start poses with every arm joint moved by U(-1, 1) x scale x START_JITTER_RAD
+    (deterministic per reset key, drawn apart from the layout's own numbers)."""
+    u = jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, 0x5EED), (6,), minval=-1.0, maxval=1.0))(keys)
+    idx = jnp.asarray(arm_qadr)
+    return qpos0.at[:, idx].add(u * scale * jnp.asarray(START_JITTER_RAD, qpos0.dtype))
+
+
 @functools.lru_cache(maxsize=None)
 def _controller(absolute: bool):
     return jax.jit(jax.vmap(functools.partial(kinematics.controller, absolute=absolute)))
@@ -60,12 +76,16 @@ class CpuEnv:
     image uint8 [N,H,W,3] (if render), wrist_image (if wrist), proprio [N,8], joint_state [N,7]."""
 
     def __init__(self, task: sim_tasks.Task, num_envs: int, image_size: int = 224, wrist: bool = False,
-                 render: bool = True, absolute: bool = False, nthread: Optional[int] = None):
+                 render: bool = True, absolute: bool = False, nthread: Optional[int] = None,
+                 start_jitter: float = 0.0):
         if num_envs < 1:
             raise ValueError(f"num_envs={num_envs}: need at least 1")
         if render and not 8 <= image_size <= 512:
             raise ValueError(f"image_size={image_size}: use 8..512 (224 for the 7B model)")
         self.task, self.n, self.size, self.wrist, self.render = task, num_envs, image_size, wrist, render
+        if not 0.0 <= start_jitter <= 1.0:
+            raise ValueError(f"start_jitter={start_jitter}: use 0 (the layout's start pose) .. 1")
+        self.start_jitter = float(start_jitter)
         self.model = sim_model.load_model()
         self.info = sim_model.scene_info()
         self.spec = sim_tasks.batch_spec(task, num_envs)
@@ -126,6 +146,9 @@ class CpuEnv:
         if keys.shape[0] != self.n:
             raise ValueError(f"got {keys.shape[0]} keys for {self.n} envs: pass jax.random.split(key, {self.n})")
         self.layout = self._reset(keys, self.spec)
+        if self.start_jitter > 0:
+            self.layout = dataclasses.replace(self.layout, qpos0=_jitter_start(self.layout.qpos0, keys, self.start_jitter,
+                                                                   tuple(self.info.arm_qadr)))
         lay = self.layout
         self._mover_params = tuple(np.asarray(x, np.float64) for x in
                                    (lay.mover_center, lay.mover_amp, lay.mover_freq, lay.mover_phase))

@@ -71,3 +71,45 @@ def test_expert_succeeds_ci(name, n):
 def test_expert_succeeds_every_real_task(name):
     succ, _ = _run(tasks.get_task(name), 16, seed=5)
     assert succ.mean() >= 0.9
+
+
+def test_start_jitter_moves_the_start_pose_within_its_bound_deterministically():
+    task = tasks.get_task("pick_block_away")
+    keys = jax.random.split(jax.random.key(9), 4)
+    plain = cpu_env.CpuEnv(task, 4, image_size=32)
+    plain.reset(keys)
+    q0 = plain.layout.qpos0.copy() if hasattr(plain.layout.qpos0, "copy") else np.asarray(plain.layout.qpos0)
+    arm = list(sim_model.scene_info().arm_qadr)
+    moved = []
+    for _ in range(2):  # twice: the same keys give the same start poses
+        env = cpu_env.CpuEnv(task, 4, image_size=32, start_jitter=0.5)
+        env.reset(keys)
+        moved.append(np.asarray(env.layout.qpos0))
+        # the controller holds the start pose it was reset to, not the layout's
+        np.testing.assert_allclose(env.q_cmd, moved[-1][:, arm], atol=1e-6)
+    np.testing.assert_array_equal(moved[0], moved[1])
+    d = moved[0] - np.asarray(q0)
+    bound = 0.5 * np.asarray(cpu_env.START_JITTER_RAD)
+    assert (np.abs(d[:, arm]) <= bound + 1e-6).all()
+    assert (np.abs(d[:, arm[:3]]) > 0).all()  # base, shoulder and elbow moved in every env
+    rest = np.setdiff1d(np.arange(d.shape[1]), arm)
+    np.testing.assert_array_equal(d[:, rest], 0.0)  # objects, drawer and fingers untouched
+    with pytest.raises(ValueError, match="start_jitter"):
+        cpu_env.CpuEnv(task, 1, image_size=32, start_jitter=-0.1)
+
+
+def test_expert_succeeds_from_jittered_starts():
+    task = tasks.get_task("pick_ball_left")
+    env = cpu_env.CpuEnv(task, 4, image_size=32, render=False, start_jitter=1.0)
+    env.reset(jax.random.split(jax.random.key(4), 4))
+    start = env.qpos.copy()
+    env.expert_init(jax.random.split(jax.random.key(5), 4))
+    for _ in range(task.max_steps):
+        _, done, succ = env.step(env.expert_action())
+        if done.all():
+            break
+    env.close()
+    assert succ.all()
+    home = cpu_env.CpuEnv(task, 4, image_size=32, render=False)
+    home.reset(jax.random.split(jax.random.key(4), 4))
+    assert np.abs(start - home.qpos).max() > 0.05  # the starts really differed
