@@ -176,9 +176,12 @@ class _RecorderEnv:
     every episode succeeds after 3 steps (random actions and frames of the right shapes)."""
 
     resets: list = []
+    jitters: list = []  # start_jitter of every env built (collection passes config.collect's)
 
-    def __init__(self, task, num_envs, image_size=224, wrist=False, render=True, absolute=False, nthread=None):
+    def __init__(self, task, num_envs, image_size=224, wrist=False, render=True, absolute=False, nthread=None,
+                 start_jitter=0.0):
         self.task, self.n, self.size, self.render = task, num_envs, image_size, render
+        _RecorderEnv.jitters.append(start_jitter)
         self.q_cmd = np.zeros((num_envs, 6), np.float32)
         self.rng = np.random.default_rng(num_envs)
 
@@ -230,7 +233,7 @@ def recorder(monkeypatch):
 
     monkeypatch.setattr(cpu_env, "CpuEnv", _RecorderEnv)
     monkeypatch.setattr(rollout, "run_batch", _stub_batch)
-    _RecorderEnv.resets = []
+    _RecorderEnv.resets, _RecorderEnv.jitters = [], []
     return _RecorderEnv
 
 
@@ -360,7 +363,9 @@ def test_train_from_config_seeds_augmentation_and_disjoint_layouts(recorder, mon
     c.collect.tasks = "pick_block_away,open_drawer"
     c.train.eval_every = 1
     c.data.augment = True
+    c.collect.start_jitter = 0.5
     streams, got = _wire(c, monkeypatch)
+    assert recorder.jitters[0] == 0.5, "config.collect.start_jitter does not reach the collector's envs"
     assert got["source"].transform.augment is not None, "config.data.augment=True trains without augmentation"
     # one collection pass on the training seed: the held-out episodes are its last ones per task
     # (collect.HoldoutSink), so they are other episodes than the trained-on ones
