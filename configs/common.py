@@ -22,6 +22,10 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.datasets = [("libero_spatial_no_noops", 1.0)]
     c.data.shuffle_buffer = 10_000
     c.data.augment = True
+    # the first head_frames frames of every episode, emitted head_repeat times an epoch
+    # (data/sampler.py); 1 = every frame once
+    c.data.head_repeat = 1
+    c.data.head_frames = 1
     c.data.fake = False  # synthetic batches of the right shapes (throughput runs, no dataset needed)
     # "rlds": datasets under data_dir (TensorFlow reads them); "memory": the sim expert's episodes
     # collected in this process into RAM (config.collect; no TensorFlow, nothing written)

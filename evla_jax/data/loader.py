@@ -59,7 +59,7 @@ class DataIterator:
 
     def __init__(self, specs, open_dataset, split, batch_size, chunk, seed, image_size, shuffle_buffer,
                  host_index, host_count, resume_from, wrist, shuffle, num_epochs, prefetch,
-                 statistics):
+                 statistics, head_repeat: int = 1, head_frames: int = 1):
         """`open_dataset(spec, wrist)` opens one dataset: an RLDSDataset (make_dataset) or a
         memory.MemoryDataset reader (memory.make_memory_dataset). Either gives num_episodes,
         dataset_hash, episode(i, chunk) -> trajectory.Episode, image_shape(wrist),
@@ -83,6 +83,8 @@ class DataIterator:
             "shuffle_buffer": int(shuffle_buffer), "shuffle": bool(shuffle),
             "host_index": self.host_index, "host_count": self.host_count,
         }
+        if head_repeat != 1:  # only then, so streams saved before the option still resume
+            self._config["head_repeat"], self._config["head_frames"] = int(head_repeat), int(head_frames)
         state = self._check_resume(resume_from) if resume_from is not None else None
         self._executor = cf.ThreadPoolExecutor(max_workers=1, thread_name_prefix="evla-data-block")
         # Each dataset's block holds its share of the shuffle buffer (frames are drawn from it at
@@ -96,7 +98,8 @@ class DataIterator:
                 load=lambda i, ds=ds: ds.episode(i, self.chunk), episode_ids=ids, seed=self.seed,
                 dataset_index=k, shuffle_buffer=max(1, int(round(shuffle_buffer * share[k]))), shuffle=shuffle,
                 num_epochs=num_epochs, state=state["streams"][k] if state else None,
-                executor=self._executor))
+                executor=self._executor, head_repeat=head_repeat,
+                head_frames=head_frames))
         self._mixture = Mixture(streams, self.weights, self.seed, state["frames"] if state else 0)
         self._batches = int(state["batches"]) if state else 0
         self._state = self._snapshot()
@@ -242,6 +245,8 @@ def make_dataset(
     num_epochs: Optional[int] = None,
     prefetch: int = 2,
     statistics: Union[None, DatasetStatistics, Sequence[DatasetStatistics], dict] = None,
+    head_repeat: int = 1,
+    head_frames: int = 1,
 ) -> DataIterator:
     """Batches from a weighted mixture of RLDS datasets; see the module docstring.
 
@@ -255,6 +260,8 @@ def make_dataset(
         num_transitions (in its DatasetStatistics).
     statistics: if given, checked against the datasets (name, dims, data hash).
     num_epochs: None repeats forever; n stops when any dataset has been read n times.
+    head_repeat, head_frames: r > 1 emits the first head_frames frames of each episode r times an
+        epoch (sampler.py); 1 (default) every frame once.
     """
     names = [s.name for s, _ in _normalize_specs(specs_with_weights)]
     dirs = data_dir if isinstance(data_dir, dict) else {n: data_dir for n in names}
@@ -267,7 +274,7 @@ def make_dataset(
 
     return DataIterator(specs_with_weights, open_dataset, split, batch_size, chunk, seed, image_size,
                         shuffle_buffer, host_index, host_count, resume_from, wrist, shuffle,
-                        num_epochs, prefetch, statistics)
+                        num_epochs, prefetch, statistics, head_repeat, head_frames)
 
 
 def prefetch_to_device(iterator: Iterator[dict], size: int = 2, sharding=None) -> Iterator[dict]:

@@ -177,6 +177,8 @@ def make_memory_dataset(
     num_epochs: Optional[int] = None,
     prefetch: int = 2,
     statistics: Union[None, DatasetStatistics, Sequence[DatasetStatistics], Dict] = None,
+    head_repeat: int = 1,
+    head_frames: int = 1,
 ) -> DataIterator:
     """Batches from a weighted mixture of MemoryDatasets: loader.make_dataset's stream, options and
     batch layout (see its docstring), with datasets in memory instead of RLDS folders.
@@ -204,4 +206,4 @@ def make_memory_dataset(
 
     return DataIterator([(ds.spec, w) for ds, w in pairs], open_dataset, "train", batch_size, chunk,
                         seed, image_size, shuffle_buffer, host_index, host_count, resume_from, wrist,
-                        shuffle, num_epochs, prefetch, statistics)
+                        shuffle, num_epochs, prefetch, statistics, head_repeat, head_frames)

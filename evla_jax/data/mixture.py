@@ -98,13 +98,14 @@ class Mixture:
     def make_dataset(self, *, batch_size: int, chunk: int = 8, seed: int = 0, image_size: Optional[int] = 224,
                      shuffle_buffer: int = 10_000, host_index: int = 0, host_count: int = 1,
                      resume_from: Optional[dict] = None, wrist: bool = False, shuffle: bool = True,
-                     num_epochs: Optional[int] = None, prefetch: int = 2, statistics=None):
+                     num_epochs: Optional[int] = None, prefetch: int = 2, statistics=None,
+                     head_repeat: int = 1, head_frames: int = 1):
         """loader.make_dataset's stream and batch layout over this mixture (see its docstring)."""
         from evla_jax.data.loader import DataIterator
 
         return DataIterator([(s, w) for s, w, _ in self.items], self.open, self.split, batch_size, chunk, seed,
                             image_size, shuffle_buffer, host_index, host_count, resume_from, wrist, shuffle,
-                            num_epochs, prefetch, statistics)
+                            num_epochs, prefetch, statistics, head_repeat, head_frames)
 
 
 def make_lerobot_dataset(roots_with_weights, spec=None, **loader_kw):

@@ -10,6 +10,9 @@ have seen. How:
 - A block's frames are emitted in a random permutation keyed by (seed, dataset, epoch, block
   start). This stands in for tf.data's shuffle buffer (it mixes about as many frames), but its
   position is (epoch, block_start, emitted) instead of the buffer's contents.
+- `head_repeat` r > 1 emits the first `head_frames` frames of every episode r times per epoch
+  instead of once (at the reset the arm's pose is the same in every layout, so only the image tells
+  where to go: docs/learning.md 2.5); the copies are shuffled with the rest of the block.
 - A mixture draws each frame's dataset from the weights with a key (seed, frame // 1024).
 - Per-host sharding: host h of n reads the episodes with index % n == h of every dataset.
 
@@ -48,6 +51,8 @@ class DatasetStream:
         num_epochs: Optional[int] = None,
         state: Optional[dict] = None,
         executor: Optional[cf.Executor] = None,
+        head_repeat: int = 1,
+        head_frames: int = 1,
     ):
         if len(episode_ids) == 0:
             raise ValueError(f"dataset {dataset_index} has no episodes for this host")
@@ -55,6 +60,10 @@ class DatasetStream:
         self.seed, self.k = int(seed), int(dataset_index)
         self.buffer = max(1, int(shuffle_buffer))
         self.shuffle, self.num_epochs = shuffle, num_epochs
+        for name, v in (("head_repeat", head_repeat), ("head_frames", head_frames)):
+            if int(v) != v or v < 1:
+                raise ValueError(f"{name}={v!r}: use an integer >= 1")
+        self.head_repeat, self.head_frames = int(head_repeat), int(head_frames)
         self.epoch, self.block_start, self.emitted = 0, 0, 0
         if state is not None:
             self.epoch, self.block_start = int(state["epoch"]), int(state["block_start"])
@@ -88,6 +97,10 @@ class DatasetStream:
         frames = np.concatenate(
             [np.stack([np.full(len(e), j), np.arange(len(e))], 1) for j, e in enumerate(episodes)]
         ) if n else np.zeros((0, 2), np.int64)
+        if self.head_repeat > 1 and n:
+            extra = np.concatenate([np.stack([np.full(m, j), np.arange(m)], 1)
+                                    for j, e in enumerate(episodes) for m in [min(self.head_frames, len(e))]])
+            frames = np.concatenate([frames] + [extra] * (self.head_repeat - 1))
         if self.shuffle:
             rng = np.random.default_rng([self.seed, _TAG_BLOCK, self.k, epoch, start])
             frames = frames[rng.permutation(len(frames))]

@@ -311,7 +311,9 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
     kind = config.data.get("source", "rlds")
     loader_kw = dict(batch_size=config.train.batch_size, chunk=mcfg.chunk_len, seed=config.seed,
                      image_size=mcfg.image_size, shuffle_buffer=config.data.shuffle_buffer,
-                     host_index=jax.process_index(), host_count=jax.process_count(), wrist=mcfg.use_wrist)
+                     host_index=jax.process_index(), host_count=jax.process_count(), wrist=mcfg.use_wrist,
+                     head_repeat=int(config.data.get("head_repeat", 1)),
+                     head_frames=int(config.data.get("head_frames", 1)))
     if kind == "memory":
         from evla_jax.data.memory import make_memory_dataset
 
@@ -363,7 +365,7 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
     with open(stats_path) as f:
         stats_json = json.load(f)
     hooks = []
-    val_kw = dict(loader_kw, seed=val_seed(config), shuffle=False, num_epochs=1, shuffle_buffer=1)
+    val_kw = dict(loader_kw, seed=val_seed(config), shuffle=False, num_epochs=1, shuffle_buffer=1, head_repeat=1)
     val_path = os.path.join(str(config.data.data_dir), val_dataset_name(names[0][0])) if kind == "rlds" else ""
     if kind == "rlds" and os.path.isdir(val_path) and any(os.scandir(val_path)):
         from evla_jax.data import make_dataset

@@ -76,3 +76,24 @@ def test_num_epochs_and_hosts():
     np.testing.assert_array_equal(host_episodes(7, 1, 3), [1, 4])
     with pytest.raises(ValueError, match="fewer than host_count"):
         host_episodes(2, 0, 3, "tiny")
+
+
+def test_head_repeat_emits_each_episodes_first_frames_that_many_times_an_epoch():
+    from collections import Counter
+
+    head, r = 2, 3
+    per_epoch = sum(LENGTHS) + sum(min(head, n) for n in LENGTHS) * (r - 1)
+    s = _stream(head_repeat=r, head_frames=head)
+    first = Counter(_frames(s, per_epoch))
+    want = Counter({(e, t): (r if t < head else 1) for e, n in enumerate(LENGTHS) for t in range(n)})
+    assert first == want  # episode 2 has one step: it is repeated, nothing past its end
+    assert Counter(_frames(s, per_epoch)) == want  # the next epoch too
+    # resumes like any stream: the same frames from a saved position
+    ref = _frames(_stream(head_repeat=r, head_frames=head), 40)
+    s2 = _stream(head_repeat=r, head_frames=head)
+    _frames(s2, 13)
+    again = _stream(state=s2.state(), head_repeat=r, head_frames=head)
+    assert _frames(again, 27) == ref[13:]
+    for bad in ({"head_repeat": 0}, {"head_frames": 0}, {"head_repeat": 1.5}):
+        with pytest.raises(ValueError, match="head_"):
+            _stream(**bad)
