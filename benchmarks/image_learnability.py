@@ -36,15 +36,10 @@ VARIANTS = ("proprio", "no_proprio", "proprio_dropout", "projector_norm")
 def expert_frames(task, n: int, seed: int, frames_per_layout: int, size: int, start_jitter: float = 0.0):
     """(images "N*T S S 3", proprio "N*T 8", chunks "N*T 8 7") of the expert's first T steps of n
     layouts, layout-major (frame t of layout i at i*T + t); chunks are the next 8 expert actions."""
-    import jax
-
-    from evla_jax.sim import cpu_env
+    from benchmarks.image_probe import _env
 
     t_len = frames_per_layout
-    env = cpu_env.CpuEnv(task, n, image_size=size, start_jitter=start_jitter)
-    keys = jax.random.split(jax.random.PRNGKey(seed), n)
-    obs = env.reset(keys)
-    env.expert_init(keys)
+    env, obs = _env(task, n, seed, size, start_jitter)
     ims, props, acts = [], [], []
     for _ in range(t_len + 8):
         ims.append(np.asarray(obs["image"]).copy())

@@ -35,12 +35,13 @@ sys.path.insert(0, ROOT)
 PICK_TASKS = "pick_block_away,pick_ball_left,pick_rock_right,stack_block_on_block2"
 
 
-def _env(task, n: int, seed: int, size: int):
+def _env(task, n: int, seed: int, size: int, start_jitter: float = 0.0):
+    """n envs of `task` reset (and the expert initialized) on keys split from `seed`; (env, obs)."""
     import jax
 
     from evla_jax.sim import cpu_env
 
-    env = cpu_env.CpuEnv(task, n, image_size=size)
+    env = cpu_env.CpuEnv(task, n, image_size=size, start_jitter=start_jitter)
     keys = jax.random.split(jax.random.PRNGKey(seed), n)
     obs = env.reset(keys)
     env.expert_init(keys)

@@ -98,8 +98,8 @@ class DatasetStream:
             [np.stack([np.full(len(e), j), np.arange(len(e))], 1) for j, e in enumerate(episodes)]
         ) if n else np.zeros((0, 2), np.int64)
         if self.head_repeat > 1 and n:
-            extra = np.concatenate([np.stack([np.full(m, j), np.arange(m)], 1)
-                                    for j, e in enumerate(episodes) for m in [min(self.head_frames, len(e))]])
+            heads = [min(self.head_frames, len(e)) for e in episodes]
+            extra = np.concatenate([np.stack([np.full(m, j), np.arange(m)], 1) for j, m in enumerate(heads)])
             frames = np.concatenate([frames] + [extra] * (self.head_repeat - 1))
         if self.shuffle:
             rng = np.random.default_rng([self.seed, _TAG_BLOCK, self.k, epoch, start])
