@@ -29,7 +29,12 @@ if __name__ == "__main__":  # run as `python -m evla_jax.sim.collect`: quiet sta
 import jax  # noqa: E402
 import numpy as np
 
-from evla_jax.sim import cpu_env, kinematics, tasks as sim_tasks
+from evla_jax.sim import cpu_env, expert as sim_expert, kinematics, tasks as sim_tasks
+
+# exec_noise (DART-style, Laskey et al. 2017): the phases whose executed moves are perturbed (the
+# approach and the carry; never the grasp or the release) and the share of their steps perturbed
+NOISY_PHASES = (sim_expert.REACH_ABOVE, sim_expert.DESCEND, sim_expert.CARRY, sim_expert.PLACE)
+EXEC_NOISE_P = 0.5
 
 
 def to_libero_gripper(g):
@@ -46,9 +51,21 @@ def batch_key(seed: int, task_index: int, batch: int):
     return jax.random.fold_in(jax.random.fold_in(jax.random.key(seed), task_index), batch)
 
 
-def run_batch(env: cpu_env.CpuEnv, key, action_mode: str = "delta", record: bool = True):
-    """Run one batch of expert episodes; returns (success [N], episodes: list of step dicts or None)."""
+def run_batch(env: cpu_env.CpuEnv, key, action_mode: str = "delta", record: bool = True,
+              exec_noise: float = 0.0):
+    """Run one batch of expert episodes; returns (success [N], episodes: list of step dicts or None).
+
+    exec_noise: 0 executes the expert's actions as recorded. s > 0 (metres) perturbs what is
+    EXECUTED, not what is recorded: on EXEC_NOISE_P of the steps of the approach and the carry
+    (NOISY_PHASES), N(0, s^2) is added to the x and y move, so the arm drifts off the expert's path
+    and the expert's next actions, recorded as the labels, bring it back (DART-style recovery data:
+    states beside the object, labelled with the move toward it). The noise has its own key
+    (fold_in(key, 1)): the layouts and the expert's parameters are those of exec_noise=0."""
+    if exec_noise < 0:
+        raise ValueError(f"exec_noise={exec_noise}: use 0 (execute the expert's actions) or a std in metres")
     k_reset, k_exp = jax.random.split(key)
+    rng = (np.random.default_rng(np.asarray(jax.random.key_data(jax.random.fold_in(key, 1))).ravel())
+           if exec_noise > 0 else None)
     n, task = env.n, env.task
     obs = env.reset(jax.random.split(k_reset, n))
     env.expert_init(jax.random.split(k_exp, n))
@@ -57,6 +74,7 @@ def run_batch(env: cpu_env.CpuEnv, key, action_mode: str = "delta", record: bool
     length = np.zeros(n, int)
     for _ in range(task.max_steps):
         q_cmd = env.q_cmd.copy()
+        phase = np.asarray(env.expert_state.phase) if rng is not None else None  # the action's phase
         a = env.expert_action()
         if record:
             stored = np.array(_to_abs(q_cmd, a)) if action_mode == "absolute" else a.copy()
@@ -69,6 +87,10 @@ def run_batch(env: cpu_env.CpuEnv, key, action_mode: str = "delta", record: bool
             if "wrist_image" in obs:
                 buf["wrist_image"].append(obs["wrist_image"])
         length += alive
+        if rng is not None:
+            on = np.isin(phase, NOISY_PHASES) & (rng.random(n) < EXEC_NOISE_P)
+            a = a.copy()
+            a[:, :2] += on[:, None] * rng.normal(0.0, exec_noise, (n, 2)).astype(np.float32)
         obs, done, _ = env.step(a)
         alive = ~done
         if done.all():
@@ -134,7 +156,7 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
             num_envs: int = 16, action_mode: str = "delta", seed: int = 0, order: str = "task",
             budget_s: float | None = None, nthread: int | None = None, progress: bool = True,
             parallel_compile: bool = False, log=None, pad_batches: bool = False,
-            start_jitter: float = 0.0) -> dict:
+            start_jitter: float = 0.0, exec_noise: float = 0.0) -> dict:
     """Run the scripted expert for `episodes` episodes of each task, in batches of num_envs, and
     hand every successful episode to `sink.add_episode(steps)` (an EpisodeWriter, a
     data.memory.MemoryDataset; None: a dry run, nothing rendered).
@@ -150,11 +172,14 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
     start_jitter: 0 starts the arm at the layout's pose; s > 0 moves the start pose by up to s x
     cpu_env.START_JITTER_RAD per joint (the gripper up to ~6 cm sideways at 1), so the arm's pose
     at a step does not give away where the expert is heading (docs/learning.md 2.5).
+    exec_noise: the std (m) of the perturbation of the executed x/y moves (run_batch); 0: none.
     Returns {"tasks": {name: {"success", "episodes", "rate"}}, "rounds" (batches every task had),
     "seconds", "compile_s" (of precompile), "steps" (of the episodes given to the sink)}.
     """
     if episodes < 1 or num_envs < 1:
         raise ValueError(f"episodes={episodes}, num_envs={num_envs}: both must be >= 1")
+    if exec_noise < 0:
+        raise ValueError(f"exec_noise={exec_noise}: use 0 (execute the expert's actions) or a std in metres")
     if order not in ("task", "round"):
         raise ValueError(f"order={order!r}: use 'task' or 'round'")
     if budget_s is not None and order != "round":
@@ -191,7 +216,7 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
                 envs[ti] = cpu_env.CpuEnv(task, n, image_size=image_size, wrist=wrist, render=sink is not None,
                                           absolute=False, nthread=nthread, start_jitter=start_jitter)
             key = batch_key(seed, ti, b)
-            succ, eps = run_batch(envs[ti], key, action_mode, record=sink is not None)
+            succ, eps = run_batch(envs[ti], key, action_mode, record=sink is not None, exec_noise=exec_noise)
             take = min(n, episodes - tried[ti])
             ok[ti] += int(succ[:take].sum())
             tried[ti] += take
@@ -228,6 +253,8 @@ def main(argv=None):
     ap.add_argument("--num_envs", type=int, default=16)
     ap.add_argument("--action_mode", default="delta", choices=("delta", "absolute"))
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--exec_noise", type=float, default=0.0,
+                    help="std (m) of the perturbation of the executed x/y moves (recovery data; 0: none)")
     ap.add_argument("--dry_run", action="store_true", help="measure success only: no images, no dataset")
     ap.add_argument("--report", default="", help="write per-task success rates to this JSON file")
     ap.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors (or EVLA_DEBUG=1)")
@@ -247,7 +274,8 @@ def main(argv=None):
     report = {"suite": args.suite, "episodes_per_task": args.episodes, "seed": args.seed}
     try:
         done = collect(tasks, args.episodes, writer, image_size=args.image_size, wrist=args.wrist,
-                       num_envs=args.num_envs, action_mode=args.action_mode, seed=args.seed)
+                       num_envs=args.num_envs, action_mode=args.action_mode, seed=args.seed,
+                       exec_noise=args.exec_noise)
     except BaseException:
         if writer is not None:
             writer.abort()

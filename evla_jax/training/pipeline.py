@@ -99,7 +99,7 @@ def ensure_sim_dataset(config, log=print) -> None:
         report = collect.collect(_collect_tasks(config), int(c.episodes) + n_val, sink, image_size=size,
                                  wrist=wrist, num_envs=int(c.get("num_envs", 16)), seed=int(config.seed),
                                  nthread=os.cpu_count(), parallel_compile=True, log=log,
-                                 start_jitter=float(c.get("start_jitter", 0.0)))
+                                 **_collect_options(c))
     except BaseException:
         writer.abort()
         if val_writer is not None:
@@ -144,7 +144,7 @@ def collect_to_memory(config, log=print, budget_s: float | None = None, num_envs
                              wrist=ds.wrist, num_envs=envs, seed=int(config.seed),
                              order="round" if budget_s is not None else "task", budget_s=budget_s,
                              nthread=nthread or os.cpu_count(), progress=progress, parallel_compile=True,
-                             log=log, start_jitter=float(c.get("start_jitter", 0.0)))
+                             log=log, **_collect_options(c))
     if ds.num_episodes == 0:
         raise RuntimeError(f"the expert succeeded on no episode ({report['tasks']}); nothing to train on")
     report["holdout"] = val if val is not None and val.num_episodes else None
@@ -168,8 +168,14 @@ def collect_validation(config, log=print, progress: bool = False):
     log(f"collecting {n} held-out validation episodes per task ({len(tasks)} tasks, seed {val_seed(config)})")
     collect.collect(tasks, n, ds, image_size=int(c.image_size), wrist=ds.wrist,
                     num_envs=int(c.get("num_envs", 16)), seed=val_seed(config), nthread=os.cpu_count(),
-                    progress=progress, pad_batches=True, start_jitter=float(c.get("start_jitter", 0.0)))
+                    progress=progress, pad_batches=True, **_collect_options(c))
     return ds if ds.num_episodes else None
+
+
+def _collect_options(c) -> dict:
+    """config.collect's options of how the expert's episodes are run (sim.collect.collect), the same
+    for the training, held-out and validation collections; absent keys (older configs): off."""
+    return dict(start_jitter=float(c.get("start_jitter", 0.0)), exec_noise=float(c.get("exec_noise", 0.0)))
 
 
 def _collect_tasks(config):

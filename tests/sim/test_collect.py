@@ -88,3 +88,62 @@ def test_collect_rejects_bad_args(tmp_path):
         collect.main(["--suite=real", "--episodes=0", "--dry_run"])
     with pytest.raises(SystemExit):
         collect.main(["--suite=real", "--episodes=1"])  # no --out
+
+
+class _Spy:
+    """Wraps a CpuEnv: keeps what the expert asked for (and in which phase) and what was executed."""
+
+    def __init__(self, env):
+        self.env, self.asked, self.phases, self.executed = env, [], [], []
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def expert_action(self):
+        self.phases.append(np.asarray(self.env.expert_state.phase).copy())
+        a = self.env.expert_action()
+        self.asked.append(a.copy())
+        return a
+
+    def step(self, action):
+        self.executed.append(np.asarray(action).copy())
+        return self.env.step(action)
+
+
+def test_exec_noise_perturbs_what_is_executed_not_what_is_recorded():
+    import jax
+
+    task = tasks.get_task("pick_block_away")
+    key = jax.random.key(3)
+    runs = {}
+    for s in (0.0, 0.01):
+        spy = _Spy(cpu_env.CpuEnv(task, 8, image_size=32))
+        succ, eps = collect.run_batch(spy, key, exec_noise=s)
+        spy.close()
+        runs[s] = (spy, succ, eps)
+    clean, noisy = runs[0.0][0], runs[0.01][0]
+    # exec_noise=0: executed == asked, bit for bit
+    np.testing.assert_array_equal(np.stack(clean.executed), np.stack(clean.asked))
+    asked, executed, phase = np.stack(noisy.asked), np.stack(noisy.executed), np.stack(noisy.phases)
+    d = executed - asked
+    np.testing.assert_array_equal(d[..., 2:], 0.0)  # z, rotation and gripper never perturbed
+    moved = np.abs(d[..., :2]).max(-1) > 0
+    noisy_phase = np.isin(phase, collect.NOISY_PHASES)
+    assert not moved[~noisy_phase].any()  # never while closing or releasing (nor retreating)
+    share = moved[noisy_phase].mean()
+    assert abs(share - collect.EXEC_NOISE_P) < 0.12, share
+    std = d[..., :2][moved].std()
+    assert 0.007 < std < 0.013, std
+    # the labels are the expert's own actions at the states it was in (gripper in LIBERO's sign)
+    eps = runs[0.01][2]
+    for i, ep in enumerate(eps):
+        T = len(ep["action"])
+        np.testing.assert_array_equal(ep["action"][:, :6], asked[:T, i, :6])
+    # the same layouts (first frames) as without noise, then other states
+    for a, b in zip(runs[0.0][2], eps):
+        np.testing.assert_array_equal(a["image"][0], b["image"][0])
+        np.testing.assert_array_equal(a["state"][0], b["state"][0])
+    assert max(np.abs(a["state"][5] - b["state"][5]).max() for a, b in zip(runs[0.0][2], eps)) > 1e-3
+    assert runs[0.01][1].mean() >= 0.75  # the expert still brings most episodes home
+    with pytest.raises(ValueError, match="exec_noise"):
+        collect.collect([task], 1, None, exec_noise=-0.01)

@@ -177,6 +177,7 @@ class _RecorderEnv:
 
     resets: list = []
     jitters: list = []  # start_jitter of every env built (collection passes config.collect's)
+    perturbed: list = []  # per executed step: did the executed action differ from the expert's
 
     def __init__(self, task, num_envs, image_size=224, wrist=False, render=True, absolute=False, nthread=None,
                  start_jitter=0.0):
@@ -184,6 +185,8 @@ class _RecorderEnv:
         _RecorderEnv.jitters.append(start_jitter)
         self.q_cmd = np.zeros((num_envs, 6), np.float32)
         self.rng = np.random.default_rng(num_envs)
+        self.expert_state = types.SimpleNamespace(phase=np.zeros(num_envs, np.int32))  # reach-above
+        self.asked = None
 
     def _obs(self):
         o = {"proprio": self.rng.normal(size=(self.n, 8)).astype(np.float32),
@@ -203,9 +206,11 @@ class _RecorderEnv:
     def expert_action(self):
         a = self.rng.normal(0, 0.01, (self.n, 7)).astype(np.float32)
         a[:, 6] = self.rng.integers(0, 2, self.n)
+        self.asked = a.copy()
         return a
 
     def step(self, action):
+        _RecorderEnv.perturbed.append(bool((np.asarray(action) != self.asked).any()))
         self.t += 1
         self.success = np.full(self.n, self.t >= 3)
         return self._obs(), self.success.copy(), self.success.copy()
@@ -233,7 +238,7 @@ def recorder(monkeypatch):
 
     monkeypatch.setattr(cpu_env, "CpuEnv", _RecorderEnv)
     monkeypatch.setattr(rollout, "run_batch", _stub_batch)
-    _RecorderEnv.resets, _RecorderEnv.jitters = [], []
+    _RecorderEnv.resets, _RecorderEnv.jitters, _RecorderEnv.perturbed = [], [], []
     return _RecorderEnv
 
 
@@ -364,8 +369,10 @@ def test_train_from_config_seeds_augmentation_and_disjoint_layouts(recorder, mon
     c.train.eval_every = 1
     c.data.augment = True
     c.collect.start_jitter = 0.5
+    c.collect.exec_noise = 0.02
     streams, got = _wire(c, monkeypatch)
     assert recorder.jitters[0] == 0.5, "config.collect.start_jitter does not reach the collector's envs"
+    assert any(recorder.perturbed), "config.collect.exec_noise does not reach the collector"
     assert got["source"].transform.augment is not None, "config.data.augment=True trains without augmentation"
     # one collection pass on the training seed: the held-out episodes are its last ones per task
     # (collect.HoldoutSink), so they are other episodes than the trained-on ones
