@@ -85,7 +85,9 @@ def ensure_sim_dataset(config, log=print) -> None:
 
     name = config.data.datasets[0][0]
     path = os.path.join(config.data.data_dir, name)
+    wanted = collect_record(config)
     if os.path.isdir(path) and any(os.scandir(path)):
+        _check_collect_record(path, wanted)
         return
     c = config.collect
     n_val = int(c.get("val_episodes", 0))
@@ -108,6 +110,7 @@ def ensure_sim_dataset(config, log=print) -> None:
     if val_writer is not None:
         val_writer.close()
     writer.close()  # the training dataset last: its folder is what marks the collection complete
+    _write_json_atomic(os.path.join(path, COLLECT_RECORD), wanted)
     log(f"collected in {report['seconds']:.0f} s: " + ", ".join(
         f"{k} {v['success']}/{v['episodes']}" for k, v in report["tasks"].items()))
 
@@ -170,6 +173,42 @@ def collect_validation(config, log=print, progress: bool = False):
                     num_envs=int(c.get("num_envs", 16)), seed=val_seed(config), nthread=os.cpu_count(),
                     progress=progress, pad_batches=True, **_collect_options(c))
     return ds if ds.num_episodes else None
+
+
+COLLECT_RECORD = "collect_options.json"  # beside the version folder of a collected dataset
+
+
+def collect_record(config) -> dict:
+    """What decides the episodes of a collected dataset: kept beside it (COLLECT_RECORD), so a run
+    whose config asks for other episodes does not silently train on these."""
+    c = config.collect
+    return dict(suite=str(c.suite), tasks=str(c.get("tasks") or ""), episodes=int(c.episodes),
+                val_episodes=int(c.get("val_episodes", 0)), image_size=int(c.image_size),
+                wrist=bool(c.get("wrist", False)), seed=int(config.seed), **_collect_options(c))
+
+
+def _check_collect_record(path: str, wanted: dict) -> None:
+    """Raise when the dataset at `path` was collected with other options than the config's (datasets
+    from before the record was kept have none and are taken as they are)."""
+    f = os.path.join(path, COLLECT_RECORD)
+    if not os.path.exists(f):
+        return
+    with open(f) as fh:
+        had = json.load(fh)
+    diff = {k: (had.get(k), v) for k, v in wanted.items() if had.get(k) != v}
+    if diff:
+        raise ValueError(
+            f"dataset {path} was collected with other options than this config's: "
+            + ", ".join(f"{k} {a!r} there, {b!r} in the config" for k, (a, b) in diff.items())
+            + ". Name another dataset (config.data.datasets) for these options, or delete the folder to "
+              "collect it again.")
+
+
+def _write_json_atomic(path: str, obj) -> None:
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, indent=1, sort_keys=True)
+    os.replace(tmp, path)
 
 
 def _collect_options(c) -> dict:

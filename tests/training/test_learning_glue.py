@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import functools
 import math
+import os
 import types
 
 import jax
@@ -430,3 +431,56 @@ def test_collector_image_size_is_the_models(variant):
 
     c = get_config(variant)
     assert int(c.collect.image_size) == trainer.model_config_from(c).image_size
+
+
+def test_a_collected_dataset_keeps_its_options_and_refuses_other_ones(monkeypatch, tmp_path):
+    """ensure_sim_dataset writes what decided the episodes beside the dataset, and a later config
+    asking for other episodes (here exec_noise) under the same name gets an error, not these."""
+    import json
+
+    from evla_jax.data import write
+    from evla_jax.sim import collect
+    from evla_jax.training import pipeline
+
+    made = []
+
+    class _Writer:  # the dataset folder appears on close, as EpisodeWriter's atomic rename makes it
+        def __init__(self, data_dir, name, size, wrist=False):
+            self.path = os.path.join(data_dir, name)
+
+        def add_episode(self, steps):
+            pass
+
+        def close(self):
+            os.makedirs(os.path.join(self.path, "1.0.0"))
+            made.append(self.path)
+
+        def abort(self):
+            pass
+
+    monkeypatch.setattr(write, "EpisodeWriter", _Writer)
+    monkeypatch.setattr(collect, "collect", lambda *a, **k: {"tasks": {}, "seconds": 0.0})
+    c = get_config_debug(tmp_path)
+    pipeline.ensure_sim_dataset(c, log=lambda s: None)
+    path = os.path.join(c.data.data_dir, c.data.datasets[0][0])
+    assert path in made
+    with open(os.path.join(path, pipeline.COLLECT_RECORD)) as fh:
+        rec = json.load(fh)
+    assert rec["exec_noise"] == 0.0 and rec["image_size"] == c.collect.image_size and rec["seed"] == c.seed
+    made.clear()
+    pipeline.ensure_sim_dataset(c, log=lambda s: None)  # the same options: reused, not collected
+    assert made == []
+    c.collect.exec_noise = 0.01
+    with pytest.raises(ValueError, match=r"exec_noise 0\.0 there, 0\.01 in the config"):
+        pipeline.ensure_sim_dataset(c, log=lambda s: None)
+    os.remove(os.path.join(path, pipeline.COLLECT_RECORD))  # a dataset from before the record: taken
+    pipeline.ensure_sim_dataset(c, log=lambda s: None)
+    assert made == []
+
+
+def get_config_debug(tmp_path):
+    from configs.sim import get_config
+
+    c = get_config("debug")
+    c.data.data_dir = str(tmp_path / "data")
+    return c
