@@ -2,7 +2,8 @@
 
 Sequence (P = patches of all images + proprio token; L = token length):
     embeddings = [emb(tokens[:, :1]) ; projected patches (; proprio) ; emb(tokens[:, 1:])]
-    with the K*D action-slot embeddings set to ZERO (training and inference alike).
+    with the K*D action-slot embeddings set to ZERO (training and inference alike; OFT's layout), or,
+    with cfg.slot_embeddings, to the learned "K*D d" `action_slot_embeddings` (slot s gets row s).
     Token index j >= 1 sits at sequence index j + P; BOS at 0. RoPE positions = 0..L+P-1.
     Attention is fully bidirectional; only right-padding keys are masked (patches always valid).
 Shifted readout: slot s in 0..K*D-1 reads the state of token index action_start - 1 + s (the
@@ -69,6 +70,9 @@ class VLA(nnx.Module):
         self.action_head = L1RegressionActionHead(cfg, init=init)
         if cfg.waypoint_head:
             self.waypoint_head = WaypointHead(cfg, init=init)
+        if cfg.slot_embeddings:  # the text embeddings' init (std 0.02)
+            self.action_slot_embeddings = nnx.Param(
+                init.normal((cfg.num_action_tokens, cfg.llm_width), 0.02, jnp.dtype(cfg.param_dtype)))
 
     # ------------------------------------------------------------------ checks
     def _check(self, obs: Observation):
@@ -108,7 +112,11 @@ class VLA(nnx.Module):
         emb = lm.embed(tokens)  # "B L d"
         j = jnp.arange(tokens.shape[1])[None, :]
         slot = (j >= start) & (j < start + n_act)
-        emb = jnp.where(slot[..., None], jnp.zeros((), emb.dtype), emb)
+        if cfg.slot_embeddings:
+            rows = jnp.take(self.action_slot_embeddings[...], jnp.clip(j - start, 0, n_act - 1), axis=0)
+            emb = jnp.where(slot[..., None], rows.astype(emb.dtype), emb)
+        else:
+            emb = jnp.where(slot[..., None], jnp.zeros((), emb.dtype), emb)
 
         lang = None
         if cfg.use_film:  # mean embedding of the valid non-action tokens (BOS, prompt, EOS)

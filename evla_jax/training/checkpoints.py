@@ -71,7 +71,7 @@ class Checkpointer:
         )
         saved = self.manager.save(step, args=args, force=force)
         if saved and dataset_statistics:
-            _write_json_atomic(os.path.join(self.directory, "dataset_statistics.json"),
+            write_json_atomic(os.path.join(self.directory, "dataset_statistics.json"),
                                dataset_statistics)
         return saved
 
@@ -145,7 +145,7 @@ def _remove_partial_steps(directory: str) -> None:
 
 
 def _remove_stale_json_tmp(directory: str) -> None:
-    """`<name>.tmp-<pid>` files of _write_json_atomic whose process is gone (killed mid-write)."""
+    """`<name>.tmp-<pid>` files of write_json_atomic whose process is gone (killed mid-write)."""
     if not os.path.isdir(directory):
         return
     for name in os.listdir(directory):
@@ -160,7 +160,9 @@ def _remove_stale_json_tmp(directory: str) -> None:
             pass
 
 
-def _write_json_atomic(path: str, obj: Any) -> None:
+def write_json_atomic(path: str, obj: Any) -> None:
+    """`obj` as JSON at `path`, whole or not at all: written to `<path>.tmp-<pid>`, then renamed
+    (a writer killed mid-write leaves only the tmp file, which _remove_stale_json_tmp knows)."""
     tmp = f"{path}.tmp-{os.getpid()}"
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=2)

@@ -110,7 +110,9 @@ def ensure_sim_dataset(config, log=print) -> None:
     if val_writer is not None:
         val_writer.close()
     writer.close()  # the training dataset last: its folder is what marks the collection complete
-    _write_json_atomic(os.path.join(path, COLLECT_RECORD), wanted)
+    from evla_jax.training.checkpoints import write_json_atomic
+
+    write_json_atomic(os.path.join(path, COLLECT_RECORD), wanted)
     log(f"collected in {report['seconds']:.0f} s: " + ", ".join(
         f"{k} {v['success']}/{v['episodes']}" for k, v in report["tasks"].items()))
 
@@ -202,13 +204,6 @@ def _check_collect_record(path: str, wanted: dict) -> None:
             + ", ".join(f"{k} {a!r} there, {b!r} in the config" for k, (a, b) in diff.items())
             + ". Name another dataset (config.data.datasets) for these options, or delete the folder to "
               "collect it again.")
-
-
-def _write_json_atomic(path: str, obj) -> None:
-    tmp = f"{path}.tmp{os.getpid()}"
-    with open(tmp, "w") as fh:
-        json.dump(obj, fh, indent=1, sort_keys=True)
-    os.replace(tmp, path)
 
 
 def _collect_options(c) -> dict:

@@ -204,6 +204,10 @@ def plan(target: dict, cfg) -> list[Entry]:
     if film:
         raise MappingError(f"FiLM parameters ({path_name(film[0])}, ...) have no mapping: importing/exporting "
                            f"FiLM models is not supported")
+    if ("action_slot_embeddings",) in target:
+        raise MappingError("the model has learned action-slot embeddings (model.slot_embeddings=True), which "
+                           "OpenVLA / OFT checkpoints do not hold: such a policy exports with export.py "
+                           "(jax.export), not to the Hugging Face layout")
     missing = sorted(path_name(p) for p in target if p not in covered)
     if missing:
         raise MappingError(f"{len(missing)} model parameters have no row in the mapping table "

@@ -281,12 +281,17 @@ def _dump(setup: Setup, report: dict) -> None:
 
 def _episode(setup: Setup, e: int, n_kill: int, first_kind: int, runner: "Runner", ref_rows: dict,
              ref_state: dict, report: dict, lock, log) -> None:
-    """One fresh workdir: n_kill runs killed at aimed moments, then one run to the end."""
+    """One fresh workdir: n_kill runs killed at aimed moments, then one run to the end.
+
+    An aimed run can end with the training finished (a random moment after the last save, or a
+    kill that missed the exit); nothing is left to kill in that workdir, so it starts over, and
+    aimed runs go on (at most 2 * n_kill + 2) until n_kill of them were killed."""
     wd = os.path.join(setup.out, f"episode-{e:02d}")
     shutil.rmtree(wd, ignore_errors=True)
-    runs = []
-    for j in range(n_kill + 1):
-        kind = KINDS[(first_kind + j) % len(KINDS)] if j < n_kill else None  # every kind in turn
+    runs, j, killed = [], 0, 0
+    while True:
+        final = killed >= n_kill or j >= 2 * n_kill + 2
+        kind = None if final else KINDS[(first_kind + killed) % len(KINDS)]  # every kind in turn
         r = runner.run(wd, kind, name=f"e{e:02d}-r{j}")
         runs.append(r)
         fails = []
@@ -322,6 +327,12 @@ def _episode(setup: Setup, e: int, n_kill: int, first_kind: int, runner: "Runner
                                  f"{r.complete_before}) landed={r.landed} partial={r.partial_after}")
             log(report["log"][-1])
             _dump(setup, report)
+        if final:
+            break
+        killed, j = killed + bool(r.killed), j + 1
+        if setup.steps in r.complete_after:  # finished: no moment left to kill it in
+            log(f"episode {e} run {j - 1} left the training finished: the workdir starts over")
+            shutil.rmtree(wd, ignore_errors=True)
     with lock:
         report["episodes"].append({"workdir": wd, "runs": len(runs), "kills": sum(r.killed for r in runs)})
 

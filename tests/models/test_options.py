@@ -78,3 +78,42 @@ def test_unrolled_layers_equal_scanned(cfg, base_model):
     np.testing.assert_allclose(np.asarray(a.logits), np.asarray(b.logits), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(a.hidden["llm_layers"]), np.asarray(b.hidden["llm_layers"]),
                                rtol=1e-5, atol=1e-5)
+
+
+def test_learned_slot_embeddings(cfg, base_model):
+    """model.slot_embeddings: slot s enters the decoder as row s of `action_slot_embeddings`; with the
+    rows zeroed the model is the OFT layout's (the base graph, whose draws come first); input ids at
+    the slots still change nothing; LoRA trains the rows; the HF export refuses them by name."""
+    from evla_jax.models.lora import trainable_filter
+    from evla_jax.weights import mapping
+
+    _, base_state, f_base = base_model
+    c = cfg.replace(lora_rank=0, slot_embeddings=True)
+    _, state, f = make_forward(c)
+    n, P = c.num_action_tokens, c.num_inserted
+    rows = np.asarray(state["action_slot_embeddings"][...])
+    assert rows.shape == (n, c.llm_width) and 0.01 < rows.std() < 0.03
+    obs = cfg.fake_obs(2, rng=7)
+    out = f(state, obs)
+    seq = np.asarray(out.hidden["llm_inputs"])
+    for b, s in enumerate(np.asarray(obs.action_start)):
+        np.testing.assert_allclose(seq[b, s + P: s + P + n], rows, rtol=1e-6)  # token j sits at j + P
+    # zero rows: exactly the OFT layout (every other parameter is the base graph's)
+    flat = [(p, v.replace(jnp.zeros_like(v[...])) if p == ("action_slot_embeddings",) else v)
+            for p, v in nnx.to_flat_state(state)]
+    zeroed = f(nnx.from_flat_state(flat), obs)
+    ref = f_base(base_state, obs)
+    np.testing.assert_allclose(np.asarray(zeroed.cont_actions), np.asarray(ref.cont_actions), rtol=1e-5, atol=1e-6)
+    assert np.abs(np.asarray(out.cont_actions) - np.asarray(ref.cont_actions)).max() > 1e-5
+    # the ids at the slots are still ignored
+    tok = np.array(obs.tokens)
+    for b, s in enumerate(np.asarray(obs.action_start)):
+        tok[b, s: s + n] = np.random.default_rng(b).integers(0, c.vocab_size, n)
+    np.testing.assert_array_equal(np.asarray(f(state, dataclasses.replace(obs, tokens=jnp.asarray(tok))).cont_actions),
+                                  np.asarray(out.cont_actions))
+    # LoRA: the rows are trained in full, like the action head
+    lc = cfg.replace(slot_embeddings=True)
+    trained = nnx.state(lc.create(0), trainable_filter(lc))
+    assert ("action_slot_embeddings",) in {p for p, _ in nnx.to_flat_state(trained)}
+    with pytest.raises(mapping.MappingError, match="slot_embeddings"):
+        mapping.plan({p: v.shape for p, v in nnx.to_flat_state(state)}, c)
