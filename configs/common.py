@@ -26,6 +26,8 @@ def base_config() -> ml_collections.ConfigDict:
     # (data/sampler.py); 1 = every frame once
     c.data.head_repeat = 1
     c.data.head_frames = 1
+    # training only: std of Gaussian noise on the normalized proprio (transforms.PolicyTransform)
+    c.data.proprio_noise = 0.0
     c.data.fake = False  # synthetic batches of the right shapes (throughput runs, no dataset needed)
     # "rlds": datasets under data_dir (TensorFlow reads them); "memory": the sim expert's episodes
     # collected in this process into RAM (config.collect; no TensorFlow, nothing written)

@@ -47,11 +47,13 @@ def _get(config, names, what):
     )
 
 
-@functools.partial(jax.jit, static_argnames=("size", "cfg", "scale", "vocab", "use_wrist", "use_proprio"))
+@functools.partial(jax.jit, static_argnames=("size", "cfg", "scale", "vocab", "use_wrist", "use_proprio",
+                                             "proprio_noise"))
 def _device_batch(images, wrist, actions, proprio, ds_idx, rng, st, *, size, cfg, scale, vocab, use_wrist,
-                  use_proprio):
+                  use_proprio, proprio_noise=0.0):
     """Loader arrays -> model inputs and targets. Images: augmented with `cfg` (training), else the
-    eval centre crop of `scale` (what a restored policy sees; 1.0 = none)."""
+    eval centre crop of `scale` (what a restored policy sees; 1.0 = none). proprio_noise > 0
+    (training only): N(0, proprio_noise^2) added to the normalized proprio's normalized dims."""
     k_img, k_wrist = jax.random.split(rng)
 
     def image_path(x, key):
@@ -65,6 +67,9 @@ def _device_batch(images, wrist, actions, proprio, ds_idx, rng, st, *, size, cfg
     out["actions"], out["action_ids"] = a, bins.encode(a, vocab)
     out["proprio"] = (normalize(proprio, st["p_q01"][ds_idx], st["p_q99"][ds_idx], st["p_mask"][ds_idx])
                       if use_proprio else None)
+    if use_proprio and proprio_noise > 0:  # its own key: the image keys stay those of a run without it
+        noise = jax.random.normal(jax.random.fold_in(rng, 7), out["proprio"].shape, jnp.float32)
+        out["proprio"] = out["proprio"] + proprio_noise * noise * st["p_mask"][ds_idx].astype(jnp.float32)
     return out
 
 
@@ -91,8 +96,13 @@ class PolicyTransform:
     use_proprio: bool = True
     waypoint: bool = False  # the model's waypoint_head: emit the auxiliary target (loss.waypoint_weight)
     prompt: str = "openvla"  # the prompt layout (actions/tokenizer.py PROMPTS), the model config's
+    # training only: the std of Gaussian noise on the normalized proprio (its normalized dims), so
+    # the arm's pose is known only roughly and the last centimetres must come from the image
+    proprio_noise: float = 0.0
 
     def __post_init__(self):
+        if not (self.proprio_noise >= 0):
+            raise ValueError(f"proprio_noise={self.proprio_noise} must be >= 0 (the std, in normalized units)")
         st = self.statistics
         st = (st,) if isinstance(st, DatasetStatistics) else tuple(st)
         if not st:
@@ -175,14 +185,14 @@ class PolicyTransform:
         "B K D" int32, pad_mask "B K" bool; waypoint "B 3" when `waypoint` is on and the batch has
         one: without it the loss says what is missing). Augments on the
         default device."""
-        return self._batch(batch, rng, self.augment)
+        return self._batch(batch, rng, self.augment, self.proprio_noise)
 
     def eval_batch(self, batch: dict) -> Tuple[Observation, dict]:
         """A loader batch as a restored policy sees it: the inference image path (resize + the eval
         centre crop, no augmentation) with train_batch's targets. Held-out validation uses it."""
         return self._batch(batch, jax.random.PRNGKey(0), None)
 
-    def _batch(self, batch: dict, rng, augment) -> Tuple[Observation, dict]:
+    def _batch(self, batch: dict, rng, augment, proprio_noise: float = 0.0) -> Tuple[Observation, dict]:
         actions = batch["actions"]
         b, k, d = actions.shape
         if (k, d) != (self.chunk, self.action_dim):
@@ -196,7 +206,7 @@ class PolicyTransform:
             batch["image"], batch.get("wrist_image") if self.use_wrist else None, actions,
             batch["proprio"] if self.use_proprio else None, jnp.asarray(ds_idx), rng, self._st,
             size=self.image_size, cfg=augment, scale=self.eval_crop_scale, vocab=self.vocab_size,
-            use_wrist=self.use_wrist, use_proprio=self.use_proprio)
+            use_wrist=self.use_wrist, use_proprio=self.use_proprio, proprio_noise=float(proprio_noise))
         tokens, mask, start = self.tokenize(batch["instruction"])
         obs = Observation(image=out["image"], tokens=tokens, token_mask=mask, action_start=start,
                           wrist_image=out["wrist_image"], proprio=out["proprio"])

@@ -397,6 +397,7 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
         raise ValueError(f"config.data.source={kind!r}: use 'rlds' (datasets on disk) or 'memory' "
                          f"(episodes collected in RAM, no TensorFlow)")
     overrides = {} if config.data.augment else {"augment": None}
+    overrides["proprio_noise"] = float(config.data.get("proprio_noise", 0.0))
     transform = PolicyTransform.from_config(mcfg, stats, tokenizer, **overrides)
     transform.check_datasets([n for n, _ in names])
     source = TransformSource(make_iterator, transform, config.seed, kind=kind)

@@ -138,3 +138,28 @@ def test_from_model_config(setup):
     spec = cfg.inputs_spec(2)
     obs = tr.inference_obs(np.zeros((2, 32, 32, 3), np.uint8), ["a", "b"], proprio=np.zeros((2, 8)))
     assert obs.image.shape == spec.image.shape and obs.tokens.shape == spec.tokens.shape
+
+
+def test_proprio_noise_is_training_only(setup):
+    """proprio_noise: train_batch adds N(0, s^2) to the normalized dims of the normalized proprio
+    (the gripper, not normalized, is left as is); eval_batch and inference_obs never add it; the
+    images and targets are those of the same key without noise."""
+    tr, stats, batch = setup
+    m = np.ones(8, bool)
+    m[7] = False  # one dim BOUNDS_Q99 leaves as is (the sim's proprio normalizes all eight)
+    stats = [dataclasses.replace(s, proprio=dataclasses.replace(s.proprio, mask=m)) for s in stats]
+    tr = dataclasses.replace(tr, statistics=tuple(stats))
+    noisy = dataclasses.replace(tr, proprio_noise=0.2)
+    key = jax.random.key(3)
+    (o0, t0), (o1, t1) = tr.train_batch(batch, key), noisy.train_batch(batch, key)
+    mask = np.stack([np.asarray(stats[d].proprio.mask) for d in batch["dataset_index"]])
+    diff = np.asarray(o1.proprio) - np.asarray(o0.proprio)
+    assert mask.any() and (~mask).any()
+    np.testing.assert_array_equal(diff[~mask], 0.0)
+    assert 0.12 < diff[mask].std() < 0.28 and abs(diff[mask].mean()) < 0.1  # the std asked for (n ~ 50)
+    np.testing.assert_array_equal(np.asarray(o1.image), np.asarray(o0.image))
+    np.testing.assert_array_equal(np.asarray(t1["actions"]), np.asarray(t0["actions"]))
+    assert not np.allclose(noisy.train_batch(batch, jax.random.key(4))[0].proprio, o1.proprio)
+    np.testing.assert_array_equal(np.asarray(noisy.eval_batch(batch)[0].proprio), np.asarray(tr.eval_batch(batch)[0].proprio))
+    with pytest.raises(ValueError, match="proprio_noise"):
+        dataclasses.replace(tr, proprio_noise=-0.1)

@@ -371,10 +371,12 @@ def test_train_from_config_seeds_augmentation_and_disjoint_layouts(recorder, mon
     c.data.augment = True
     c.collect.start_jitter = 0.5
     c.collect.exec_noise = 0.02
+    c.data.proprio_noise = 0.3
     streams, got = _wire(c, monkeypatch)
     assert recorder.jitters[0] == 0.5, "config.collect.start_jitter does not reach the collector's envs"
     assert any(recorder.perturbed), "config.collect.exec_noise does not reach the collector"
     assert got["source"].transform.augment is not None, "config.data.augment=True trains without augmentation"
+    assert got["source"].transform.proprio_noise == 0.3, "config.data.proprio_noise does not reach the transform"
     # one collection pass on the training seed: the held-out episodes are its last ones per task
     # (collect.HoldoutSink), so they are other episodes than the trained-on ones
     assert got["collect_seeds"] == [c.seed]
@@ -391,7 +393,7 @@ def test_train_from_config_seeds_augmentation_and_disjoint_layouts(recorder, mon
     c2.collect.tasks = "open_drawer"
     c2.data.augment = False
     _, got2 = _wire(c2, monkeypatch)
-    assert got2["source"].transform.augment is None
+    assert got2["source"].transform.augment is None and got2["source"].transform.proprio_noise == 0.0
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
