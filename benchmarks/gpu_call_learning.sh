@@ -12,10 +12,10 @@ source benchmarks/gpu_setup.sh
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 mkdir -p "$OUT/cpu" "$OUT/gpu"
 A_S=${A_S:-500}; B_S=${B_S:-540}
+# the default, and the recipe whose policy reads the image (docs/learning.md 2.7) at 3,400 and 8,000 steps
 A_VARIANTS=${A_VARIANTS:-"default: ; \
-wp1: model.overrides.waypoint_head=True loss.waypoint_weight=1.0 ; \
-wp3: model.overrides.waypoint_head=True loss.waypoint_weight=3.0 ; \
-steps8k: train.steps=8000 optim.total_steps=8000 train.time_budget_s=120"}
+pn15_head8: data.proprio_noise=0.15 data.head_frames=8 data.head_repeat=3 optim.lr=5e-4 ; \
+pn15_head8_8k: data.proprio_noise=0.15 data.head_frames=8 data.head_repeat=3 optim.lr=5e-4 train.steps=8000 optim.total_steps=8000 train.time_budget_s=150"}
 B_VARIANTS=${B_VARIANTS:-"small: train.steps=6000 optim.total_steps=6000 train.time_budget_s=190 train.eval_every=1500 train.eval_episodes=2"}
 [ "$A_S" -gt 0 ] && timeout $((A_S + 10)) python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 46 \
   --val_episodes 3 --eval_episodes ${A_EVAL:-12} --eval_num_envs 72 --num_envs 48 --total_s $A_S --backend cpu \
