@@ -112,11 +112,11 @@ class VLA(nnx.Module):
         emb = lm.embed(tokens)  # "B L d"
         j = jnp.arange(tokens.shape[1])[None, :]
         slot = (j >= start) & (j < start + n_act)
-        if cfg.slot_embeddings:
-            rows = jnp.take(self.action_slot_embeddings[...], jnp.clip(j - start, 0, n_act - 1), axis=0)
-            emb = jnp.where(slot[..., None], rows.astype(emb.dtype), emb)
-        else:
-            emb = jnp.where(slot[..., None], jnp.zeros((), emb.dtype), emb)
+        fill = jnp.zeros((), emb.dtype)
+        if cfg.slot_embeddings:  # row s at slot s
+            row = jnp.clip(j - start, 0, n_act - 1)
+            fill = jnp.take(self.action_slot_embeddings[...], row, axis=0).astype(emb.dtype)
+        emb = jnp.where(slot[..., None], fill, emb)
 
         lang = None
         if cfg.use_film:  # mean embedding of the valid non-action tokens (BOS, prompt, EOS)
