@@ -9,6 +9,8 @@ and repeat (XLA flags are per process), variants interleaved so a noisy machine 
   bare          the bare prompt (the instruction alone), 116 text tokens
   bare+matmul   and the attention as explicit matmuls (layers.attention "matmul")
   default       and two host devices (train.host_devices=2): today's configs/sim.py:cpu
+  words         and the built-in word tokenizer (model.tokenizer="builtin:words", vocab_size 572):
+                76 text tokens instead of 116 (an option; docs/learning.md 2.8)
 Prints the median step time of each, writes benchmarks/results/cpu_step.json (machine, command,
 date, load average before and after). Measures only; asserts nothing.
 """
@@ -29,6 +31,9 @@ VARIANTS = {
     "bare": dict(prompt="bare", max_tokens=116, attention_impl=None, host_devices=0),
     "bare+matmul": dict(prompt="bare", max_tokens=116, attention_impl="matmul", host_devices=0),
     "default": dict(prompt="bare", max_tokens=116, attention_impl="matmul", host_devices=2),
+    # the instruction in the word tokenizer: the longest of every suite in 13 tokens instead of 57
+    "words": dict(prompt="bare", max_tokens=76, attention_impl="matmul", host_devices=2,
+                  overrides=dict(vocab_size=572)),
     # candidate perception upgrades of the default (issue 16, session 5): wider towers, finer images
     "mini-towers": dict(prompt="bare", max_tokens=116, attention_impl="matmul", host_devices=2,
                         overrides=dict(dino="mini/14", siglip="mini/14")),

@@ -71,6 +71,13 @@ def get_config(variant: str = "cpu"):
         # explicit matmuls (layers.attention "matmul"), twice as fast on a CPU as the XLA path
         c.model.overrides.prompt = "bare"
         c.model.overrides.max_tokens = 116
+        # the byte tokenizer's 259 ids + 256 bins (the debug model's own; here so that the command
+        # line can change it): the built-in word tokenizer (one id a word, 13 tokens for the longest
+        # instruction) needs 572, and 76 text positions: --config.model.tokenizer=builtin:words
+        # --config.model.overrides.vocab_size=572 --config.model.overrides.max_tokens=76 runs 1.6x
+        # the steps a second here, and reached no more success in the same steps or time
+        # (docs/learning.md 2.8)
+        c.model.overrides.vocab_size = 515
         c.model.overrides.attention_impl = "matmul"
         # XLA:CPU runs this model's ops on one thread: two CPU devices, half the batch each,
         # keep both cores busy (about 1.3x the steps per second here)

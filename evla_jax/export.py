@@ -61,6 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from evla_jax import atomic, serving
+from evla_jax.actions import tokenizer as tok_lib
 
 FORMAT_VERSION = 1
 STEP_FILE = "policy_step.jaxexport"
@@ -314,7 +315,9 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
         with open(os.path.join(tmp, STATS_FILE), "w") as f:
             json.dump({dataset: entry}, f, indent=2)
         tok = {"kind": "byte", "file": None}
-        if tokenizer_path is not None:
+        if tokenizer_path is not None and tok_lib.is_builtin(tokenizer_path):
+            tok = {"kind": "builtin", "name": tokenizer_path, "file": None}
+        elif tokenizer_path is not None:
             src = os.path.join(tokenizer_path, TOKENIZER_FILE) if os.path.isdir(tokenizer_path) else tokenizer_path
             if not os.path.isfile(src):
                 raise FileNotFoundError(f"no tokenizer model at {tokenizer_path!r}; pass the checkpoint's "

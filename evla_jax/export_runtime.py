@@ -208,8 +208,15 @@ class ExportedPolicy:
                 raise ExportError(f"{directory}: parameter {n} is {x.shape} {x.dtype}, the artifact "
                                   f"expects {aval.shape} {aval.dtype}")
         t = manifest["tokenizer"]
-        tokenizer = (tok_lib.ByteTokenizer() if t["kind"] == "byte"
-                     else tok_lib.LlamaTokenizer(os.path.join(directory, t["file"])))
+        if t["kind"] == "byte":
+            tokenizer = tok_lib.ByteTokenizer()
+        elif t["kind"] == "builtin":
+            tokenizer = tok_lib.get_tokenizer(t.get("name"))
+        elif t["kind"] == "sentencepiece":
+            tokenizer = tok_lib.LlamaTokenizer(os.path.join(directory, t["file"]))
+        else:
+            raise ExportError(f"{directory}: manifest names tokenizer kind {t['kind']!r}; this runtime "
+                              f"reads byte, builtin and sentencepiece (an artifact from a newer evla-jax?)")
         return cls(directory, manifest, step_exp, init_exp, params, tokenizer)
 
     # ------------------------------------------------------------------ batched calls

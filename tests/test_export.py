@@ -341,3 +341,52 @@ def test_cli_ensembler_default_is_the_one_the_run_was_evaluated_with(monkeypatch
         config["eval"] = eval_section
     _, kw = _export_cli_with_stubs(monkeypatch, tmp_path, config, flag)
     assert kw["ensembler"] == want
+
+
+def test_a_word_tokenized_checkpoint_exports_with_its_tokenizer(tmp_path):
+    """A run trained with model.tokenizer="builtin:words" (configs/sim.py:cpu's): the manifest names
+    the built-in tokenizer, the runtime tokenizes as training did, the restored policy reads it too,
+    and the Hugging Face export (which cannot carry it) refuses by name instead of writing bytes."""
+    from evla_jax.actions import tokenizer as tok
+    from evla_jax.evaluation.policy import load_policy
+    from evla_jax.training import trainer
+    from evla_jax.weights import export_hf
+    from tests.training.configs_for_tests import debug_config
+
+    stats = {"libero_spatial_no_noops": _stats()[DATASET]}
+    cfg = debug_config(str(tmp_path / "run"), steps=1, batch_size=2)
+    cfg.model.tokenizer = "builtin:words"
+    cfg.model.overrides.vocab_size = 259 + len(tok.WORDS) + 256
+    trainer.run(cfg, statistics=stats, progress=False, log=lambda s: None)
+    out = str(tmp_path / "export")
+    assert E.main(["--checkpoint", str(tmp_path / "run"), "--out", out, "--platforms", "cpu"]) == 0
+    m = json.load(open(os.path.join(out, "manifest.json")))
+    assert m["tokenizer"] == {"kind": "builtin", "name": "builtin:words", "file": None}
+    p = ExportedPolicy.load(out)
+    assert isinstance(p.tokenizer, tok.WordTokenizer)
+    want = tok.build_tokens(tok.WordTokenizer(), INSTRUCTIONS, p.chunk_len * p.action_dim, p.max_tokens,
+                            prompt=p.prompt)
+    for got, ref in zip(p.tokenize(INSTRUCTIONS), want):
+        np.testing.assert_array_equal(got, ref)
+    assert want[2][1] == len(tok.prompt_ids(tok.WordTokenizer(), INSTRUCTIONS[1], p.prompt))
+    step = p.session().infer(np.zeros((p.input_size, p.input_size, 3), np.uint8), "open the drawer")
+    assert step.actions.shape == (8, 7) and np.all(np.isfinite(step.actions))
+    assert isinstance(load_policy(str(tmp_path / "run")).tokenizer, tok.WordTokenizer)
+    with pytest.raises(export_hf.ExportError, match="builtin:words"):
+        export_hf.export_run(str(tmp_path / "run"), str(tmp_path / "hf"))
+    assert not os.path.exists(tmp_path / "hf")
+
+
+def test_a_checkpoint_whose_tokenizer_outgrows_its_vocab_is_refused(monkeypatch):
+    """The debug model's 515 ids hold only the byte tokenizer's: restored with builtin:words it
+    would read word ids as action bins; load_policy refuses before building anything."""
+    from evla_jax.evaluation.policy import load_policy
+    from evla_jax.models.config import get_model_config
+    from evla_jax.training import checkpoints
+
+    meta = {"config": {"model": {"tokenizer": "builtin:words"}, "data": {}}, "directory": "/run/checkpoints",
+            "dataset_statistics": _stats(), "step": 1}
+    monkeypatch.setattr(checkpoints, "restore_policy",
+                        lambda *a, **k: (get_model_config("debug"), None, None, meta))
+    with pytest.raises(ValueError, match="vocab_size to at least 572"):
+        load_policy("/run")

@@ -5,14 +5,23 @@
 
 (prompt "openvla"; "bare" puts the lowercased instruction and a newline in place of the template).
 
-Two tokenizers share one interface (`bos_id`, `eos_id`, `pad_id`, `encode(text) -> list[int]`
-without BOS/EOS, `space_marker_id`):
+Three tokenizers share one interface (`bos_id`, `eos_id`, `pad_id`, `num_ids`,
+`encode(text) -> list[int]` without BOS/EOS, `space_marker_id`):
 - `LlamaTokenizer`: the real Llama-2 SentencePiece model from a checkpoint's tokenizer.model.
   Llama emits the lone space marker (id 29871) after "Out:" only sometimes; OpenVLA appends it
   when missing, and so do we.
 - `ByteTokenizer`: built in, for models trained from scratch (no download). Its ids follow
   Llama's own layout for special and byte-fallback tokens: 0 <unk>, 1 <s>, 2 </s>, 3..258 the
   UTF-8 bytes; the bins are the last 256 ids of the model's base vocabulary (>= 515).
+- `WordTokenizer`: built in too: the byte tokenizer's ids plus one id per word of a fixed list
+  (`WORDS`: every word of the twin's instructions and common manipulation words), a word taking
+  the space before it as SentencePiece's "\u2581word" pieces do; anything else falls back to
+  bytes. An instruction of the twin is 3-12 tokens instead of 15-56, so a from-scratch model's
+  decoder runs 40 fewer positions (configs/sim.py:cpu).
+
+A model config's `tokenizer` names one: None or "builtin:bytes", "builtin:words", or the path of
+a SentencePiece tokenizer.model (or of a folder holding one). The name travels in the
+checkpoint's config and in the exported manifest.
 
 This file knows nothing of models or datasets; it only turns strings into ids.
 """
@@ -20,6 +29,7 @@ This file knows nothing of models or datasets; it only turns strings into ids.
 from __future__ import annotations
 
 import os
+import re
 from typing import Protocol, Sequence
 
 import numpy as np
@@ -37,6 +47,7 @@ class Tokenizer(Protocol):
     bos_id: int
     eos_id: int
     pad_id: int
+    num_ids: int  # ids are 0 .. num_ids - 1: a model's action bins must start at or after it
     space_marker_id: int | None
 
     def encode(self, text: str) -> list[int]: ...
@@ -58,6 +69,68 @@ class ByteTokenizer:
         return bytes(int(i) - 3 for i in ids if 3 <= int(i) < 259).decode("utf-8", errors="replace")
 
 
+# The words of WordTokenizer, in id order (259 + index). Append only: a trained model's embeddings
+# are indexed by these ids, so reordering or removing one silently changes what a checkpoint reads.
+WORDS = (
+    # every word of the twin's instructions (sim/tasks.py, all five suites)
+    "and", "away", "ball", "block", "blue", "close", "cube", "drawer", "from", "green", "it",
+    "left", "on", "open", "pick", "place", "purple", "red", "right", "robot", "rock", "stack",
+    "the", "to", "up",
+    # common words of tabletop instructions (LIBERO, BridgeData, the arm's own tasks)
+    "a", "in", "into", "of", "onto", "put", "top", "bowl", "plate", "cup", "mug", "box",
+    "basket", "table", "shelf", "cabinet", "stove", "microwave", "turn", "move", "push", "pull",
+    "lift", "grasp", "front", "back", "middle", "yellow", "white", "black", "orange", "small",
+)
+BYTE_IDS = 259  # 3 specials + 256 bytes: where WordTokenizer's words begin
+_LOWER_WORD = re.compile(r"[a-z]+")
+
+
+class WordTokenizer:
+    """ByteTokenizer's ids (0 <unk>, 1 <s>, 2 </s>, 3..258 bytes) and one id per word of WORDS
+    (259..). A word of WORDS at the start of the text, or after a space (the space absorbed into
+    the word's id, as SentencePiece's "\u2581word"), and not followed by another letter, is one
+    token; every other character is its UTF-8 bytes. `decode(encode(t)) == t` for every string.
+    Words are matched lowercase (prompt_text lowercases the instruction); needs no file."""
+
+    bos_id = 1
+    eos_id = 2
+    pad_id = 0
+    space_marker_id = None
+    words = WORDS
+    num_ids = BYTE_IDS + len(WORDS)
+
+    def __init__(self):
+        if len(set(self.words)) != len(self.words) or not all(_LOWER_WORD.fullmatch(w) for w in self.words):
+            raise ValueError("WordTokenizer.words must be distinct lowercase a-z words")
+        self._ids = {w: BYTE_IDS + i for i, w in enumerate(self.words)}
+
+    def encode(self, text: str) -> list[int]:
+        ids, i, n = [], 0, len(text)
+        while i < n:
+            start = i if i == 0 else i + 1  # a word begins the text, or follows the space at i
+            if i == 0 or text[i] == " ":
+                m = _LOWER_WORD.match(text, start)
+                if m is not None and m.group(0) in self._ids:  # [a-z]+ is greedy: m ends at a non-letter
+                    ids.append(self._ids[m.group(0)])
+                    i = m.end()
+                    continue
+            ids.extend(3 + b for b in text[i].encode("utf-8"))
+            i += 1
+        return ids
+
+    def decode(self, ids: Sequence[int]) -> str:
+        out = bytearray()
+        for k, t in enumerate(int(i) for i in ids):
+            if 3 <= t < BYTE_IDS:
+                out.append(t - 3)
+            elif BYTE_IDS <= t < self.num_ids:
+                out += (b"" if k == 0 else b" ") + self.words[t - BYTE_IDS].encode("ascii")
+        return out.decode("utf-8", errors="replace")
+
+
+BUILTIN = {"builtin:bytes": ByteTokenizer, "builtin:words": WordTokenizer}
+
+
 class LlamaTokenizer:
     """Llama-2's SentencePiece tokenizer (the tokenizer.model that OpenVLA checkpoints ship)."""
 
@@ -76,6 +149,7 @@ class LlamaTokenizer:
         self.eos_id = self.sp.eos_id()
         pad = self.sp.pad_id()
         self.pad_id = pad if pad >= 0 else 0  # Llama-2 has no pad token; HF pads with 0 (<unk>) too.
+        self.num_ids = int(self.sp.get_piece_size())
         # 29871 in Llama-2; found by piece so that small test models behave the same way.
         sid = self.sp.piece_to_id("\u2581")
         self.space_marker_id = sid if sid != self.sp.unk_id() else None
@@ -88,13 +162,33 @@ class LlamaTokenizer:
 
 
 def get_tokenizer(path: str | None) -> Tokenizer:
-    """SentencePiece tokenizer from `path` (a tokenizer.model file or a folder holding one), or the
-    built-in byte tokenizer when `path` is None."""
+    """The tokenizer a model config names: None or "builtin:bytes" (ByteTokenizer), "builtin:words"
+    (WordTokenizer), else a SentencePiece tokenizer.model file or a folder holding one."""
     if path is None:
         return ByteTokenizer()
+    if path in BUILTIN:
+        return BUILTIN[path]()
+    if path.startswith("builtin:"):
+        raise ValueError(f"unknown built-in tokenizer {path!r}; use one of {sorted(BUILTIN)}, or the "
+                         f"path of a SentencePiece tokenizer.model")
     if os.path.isdir(path):
         path = os.path.join(path, "tokenizer.model")
     return LlamaTokenizer(path)
+
+
+def is_builtin(path: str | None) -> bool:
+    """Whether a model config's `tokenizer` is one that needs no file (None or a BUILTIN name)."""
+    return path is None or path in BUILTIN
+
+
+def check_fits(tokenizer: Tokenizer, first_bin_id: int, what: str = "the model") -> None:
+    """Raises if the tokenizer's ids reach into the action bins (the last 256 ids of the vocab)."""
+    n = int(getattr(tokenizer, "num_ids", 0))
+    if n > first_bin_id:
+        raise ValueError(
+            f"{type(tokenizer).__name__} emits ids up to {n - 1} but {what}'s action bins start at id "
+            f"{first_bin_id}: set the model's vocab_size to at least {n + 256} (padded_vocab_size at "
+            f"least as large), or use a tokenizer with fewer ids")
 
 
 def prompt_template(prompt: str) -> str:

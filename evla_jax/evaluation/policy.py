@@ -288,7 +288,7 @@ def load_policy(checkpoint_dir: str, step: int | None = None, dataset: str | Non
     projections fused), "int8" / "int4" / "fp8" (quantized decoder), "as_trained" (the training
     layout). models/inference.py:to_serving_layout builds it."""
     from evla_jax import serving
-    from evla_jax.actions.tokenizer import get_tokenizer
+    from evla_jax.actions.tokenizer import check_fits, get_tokenizer
     from evla_jax.data.augment import AugmentConfig
     from evla_jax.data.datasets import get_spec
     from evla_jax.data.statistics import load_statistics
@@ -298,6 +298,8 @@ def load_policy(checkpoint_dir: str, step: int | None = None, dataset: str | Non
     mcfg, graphdef, params, meta = restore_policy(checkpoint_dir, step)
     serving_layout, _ = serving.resolve(serving_layout, mcfg.name, serving_table)  # checks the name
     config = meta["config"]
+    tokenizer = get_tokenizer((config.get("model") or {}).get("tokenizer"))
+    check_fits(tokenizer, mcfg.first_bin_id, f"the checkpoint {meta['directory']}")
     table = load_statistics(meta["dataset_statistics"]) if meta["dataset_statistics"] else {}
     if not table:
         raise ValueError(f"checkpoint {meta['directory']} holds no dataset statistics: it cannot "
@@ -316,9 +318,8 @@ def load_policy(checkpoint_dir: str, step: int | None = None, dataset: str | Non
     except (KeyError, ValueError):
         mode = "delta"
     augment = bool((config.get("data") or {}).get("augment", True))
-    tok_path = (config.get("model") or {}).get("tokenizer")
     return VLAPolicy(model_config=mcfg, graphdef=graphdef, weights=(params,),
-                     statistics=table[dataset], tokenizer=get_tokenizer(tok_path),
+                     statistics=table[dataset], tokenizer=tokenizer,
                      crop_scale=AugmentConfig().crop_scale if augment else 1.0, action_mode=mode,
                      render_size=render_size, name=os.path.basename(os.path.normpath(checkpoint_dir)),
                      run_config=config)

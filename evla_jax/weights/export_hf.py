@@ -209,6 +209,16 @@ def export_run(run_dir: str, out_dir: str, step: Optional[int] = None, **kw) -> 
 
     cfg, _, params, meta = restore_policy(run_dir, step)  # weights only: no optimizer state read
     tok = (meta["config"].get("model") or {}).get("tokenizer")
+    if tok not in (None, "builtin:bytes") and not (isinstance(tok, str) and os.path.exists(tok)):
+        raise ExportError(
+            f"{run_dir} was trained with the tokenizer {tok!r}, which a Hugging Face folder cannot carry "
+            f"(it holds a SentencePiece tokenizer.model or none, read as the byte tokenizer): export it "
+            f"with `python -m evla_jax.export` (its manifest names the built-in tokenizer) instead"
+            if isinstance(tok, str) and tok.startswith("builtin:") else
+            f"{run_dir} was trained with the tokenizer {tok!r}, which is not here: pass a run whose "
+            f"tokenizer.model exists on this machine")
+    if isinstance(tok, str) and os.path.isdir(tok):
+        tok = os.path.join(tok, "tokenizer.model")
     tok = tok if isinstance(tok, str) and os.path.isfile(tok) else None
     return export_hf(out_dir, params, cfg, dataset_statistics=meta["dataset_statistics"] or None,
                      tokenizer=tok, step=meta["step"], **kw)
