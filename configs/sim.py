@@ -74,8 +74,8 @@ def get_config(variant: str = "cpu"):
         # the byte tokenizer's 259 ids + 256 bins (the debug model's own; here so that the command
         # line can change it): the built-in word tokenizer (one id a word, 13 tokens for the longest
         # instruction) needs 572, and 76 text positions: --config.model.tokenizer=builtin:words
-        # --config.model.overrides.vocab_size=572 --config.model.overrides.max_tokens=76 runs 1.6x
-        # the steps a second here, and reached no more success in the same steps or time
+        # --config.model.overrides.vocab_size=572 --config.model.overrides.max_tokens=76 makes a step
+        # 1.4x faster here (benchmarks/cpu_step.py), and reached no more success in the same steps or time
         # (docs/learning.md 2.8)
         c.model.overrides.vocab_size = 515
         c.model.overrides.attention_impl = "matmul"

@@ -83,6 +83,9 @@ WORDS = (
 )
 BYTE_IDS = 259  # 3 specials + 256 bytes: where WordTokenizer's words begin
 _LOWER_WORD = re.compile(r"[a-z]+")
+_WORD_IDS = {w: BYTE_IDS + i for i, w in enumerate(WORDS)}
+if len(_WORD_IDS) != len(WORDS) or not all(_LOWER_WORD.fullmatch(w) for w in WORDS):
+    raise ValueError("tokenizer.WORDS must be distinct lowercase a-z words")
 
 
 class WordTokenizer:
@@ -99,19 +102,13 @@ class WordTokenizer:
     words = WORDS
     num_ids = BYTE_IDS + len(WORDS)
 
-    def __init__(self):
-        if len(set(self.words)) != len(self.words) or not all(_LOWER_WORD.fullmatch(w) for w in self.words):
-            raise ValueError("WordTokenizer.words must be distinct lowercase a-z words")
-        self._ids = {w: BYTE_IDS + i for i, w in enumerate(self.words)}
-
     def encode(self, text: str) -> list[int]:
         ids, i, n = [], 0, len(text)
         while i < n:
-            start = i if i == 0 else i + 1  # a word begins the text, or follows the space at i
-            if i == 0 or text[i] == " ":
-                m = _LOWER_WORD.match(text, start)
-                if m is not None and m.group(0) in self._ids:  # [a-z]+ is greedy: m ends at a non-letter
-                    ids.append(self._ids[m.group(0)])
+            if i == 0 or text[i] == " ":  # a word begins the text, or follows the space at i
+                m = _LOWER_WORD.match(text, i if i == 0 else i + 1)
+                if m is not None and m.group(0) in _WORD_IDS:  # [a-z]+ is greedy: m ends at a non-letter
+                    ids.append(_WORD_IDS[m.group(0)])
                     i = m.end()
                     continue
             ids.extend(3 + b for b in text[i].encode("utf-8"))
@@ -171,9 +168,12 @@ def get_tokenizer(path: str | None) -> Tokenizer:
     if path.startswith("builtin:"):
         raise ValueError(f"unknown built-in tokenizer {path!r}; use one of {sorted(BUILTIN)}, or the "
                          f"path of a SentencePiece tokenizer.model")
-    if os.path.isdir(path):
-        path = os.path.join(path, "tokenizer.model")
-    return LlamaTokenizer(path)
+    return LlamaTokenizer(model_file(path))
+
+
+def model_file(path: str) -> str:
+    """A SentencePiece tokenizer path as configs give it: the file, or a folder holding tokenizer.model."""
+    return os.path.join(path, "tokenizer.model") if os.path.isdir(path) else path
 
 
 def is_builtin(path: str | None) -> bool:

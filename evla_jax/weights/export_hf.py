@@ -29,6 +29,7 @@ import ml_dtypes
 import numpy as np
 from flax import nnx
 
+from evla_jax.actions.tokenizer import model_file
 from evla_jax.weights import mapping
 from evla_jax.weights.hf_config import hf_config_from_model_config, timm_kwargs
 from evla_jax.weights.safetensors_io import Item, SafetensorsReader, write_file, write_json_atomic, write_sharded
@@ -209,17 +210,18 @@ def export_run(run_dir: str, out_dir: str, step: Optional[int] = None, **kw) -> 
 
     cfg, _, params, meta = restore_policy(run_dir, step)  # weights only: no optimizer state read
     tok = (meta["config"].get("model") or {}).get("tokenizer")
-    if tok not in (None, "builtin:bytes") and not (isinstance(tok, str) and os.path.exists(tok)):
+    if tok == "builtin:bytes":
+        tok = None  # what a folder without tokenizer.model is read as
+    elif isinstance(tok, str) and tok.startswith("builtin:"):
         raise ExportError(
             f"{run_dir} was trained with the tokenizer {tok!r}, which a Hugging Face folder cannot carry "
             f"(it holds a SentencePiece tokenizer.model or none, read as the byte tokenizer): export it "
-            f"with `python -m evla_jax.export` (its manifest names the built-in tokenizer) instead"
-            if isinstance(tok, str) and tok.startswith("builtin:") else
-            f"{run_dir} was trained with the tokenizer {tok!r}, which is not here: pass a run whose "
-            f"tokenizer.model exists on this machine")
-    if isinstance(tok, str) and os.path.isdir(tok):
-        tok = os.path.join(tok, "tokenizer.model")
-    tok = tok if isinstance(tok, str) and os.path.isfile(tok) else None
+            f"with `python -m evla_jax.export` (its manifest names the built-in tokenizer) instead")
+    elif tok is not None:
+        tok = model_file(tok)
+        if not os.path.isfile(tok):
+            raise ExportError(f"{run_dir} was trained with the tokenizer {tok!r}, which is not here: pass "
+                              f"a run whose tokenizer.model exists on this machine")
     return export_hf(out_dir, params, cfg, dataset_statistics=meta["dataset_statistics"] or None,
                      tokenizer=tok, step=meta["step"], **kw)
 
