@@ -28,6 +28,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.head_frames = 1
     # training only: std of Gaussian noise on the normalized proprio (transforms.PolicyTransform)
     c.data.proprio_noise = 0.0
+    # the dims it is added to: "" every dim, else comma-separated names of transforms.PROPRIO_NAMES
+    # (x, y, z, roll, pitch, yaw, finger_l, finger_r), e.g. "x,y": the height and fingers stay exact
+    c.data.proprio_noise_dims = ""
     c.data.fake = False  # synthetic batches of the right shapes (throughput runs, no dataset needed)
     # "rlds": datasets under data_dir (TensorFlow reads them); "memory": the sim expert's episodes
     # collected in this process into RAM (config.collect; no TensorFlow, nothing written)

@@ -66,18 +66,18 @@ def get_config(variant: str = "cpu"):
         c.model.overrides.llm_kv_heads = 4
         c.model.overrides.llm_mlp_dim = 344
         # the decoder's sequence is most of a CPU step's time: the bare prompt (the instruction
-        # alone, byte tokens) and room for the longest instruction of every suite (56 bytes):
-        # 1 + 57 + 56 + 1 = 115 tokens (OpenVLA's template would add 46), and the attention as
-        # explicit matmuls (layers.attention "matmul"), twice as fast on a CPU as the XLA path
+        # alone) in the built-in word tokenizer (one id a word of the twin's instructions, bytes for
+        # anything else: 13 tokens for the longest instruction where bytes need 57), so 76 text
+        # positions hold it with the 56 action slots, and a step is 1.4x faster than with bytes
+        # (benchmarks/cpu_step.py; docs/learning.md 2.8); its 316 ids + 256 bins make 572
+        # (--config.model.tokenizer=builtin:bytes --config.model.overrides.vocab_size=515
+        # --config.model.overrides.max_tokens=116 trains on bytes, as until 2026-12-18); the
+        # attention as explicit matmuls (layers.attention "matmul"), twice as fast on a CPU as the
+        # XLA path
         c.model.overrides.prompt = "bare"
-        c.model.overrides.max_tokens = 116
-        # the byte tokenizer's 259 ids + 256 bins (the debug model's own; here so that the command
-        # line can change it): the built-in word tokenizer (one id a word, 13 tokens for the longest
-        # instruction) needs 572, and 76 text positions: --config.model.tokenizer=builtin:words
-        # --config.model.overrides.vocab_size=572 --config.model.overrides.max_tokens=76 makes a step
-        # 1.4x faster here (benchmarks/cpu_step.py), and reached no more success in the same steps or time
-        # (docs/learning.md 2.8)
-        c.model.overrides.vocab_size = 515
+        c.model.tokenizer = "builtin:words"
+        c.model.overrides.max_tokens = 76
+        c.model.overrides.vocab_size = 572
         c.model.overrides.attention_impl = "matmul"
         # XLA:CPU runs this model's ops on one thread: two CPU devices, half the batch each,
         # keep both cores busy (about 1.3x the steps per second here)
@@ -88,12 +88,21 @@ def get_config(variant: str = "cpu"):
         c.collect.image_size = 56
         c.data.datasets = [("evla_sim_real6_56px", 1.0)]
         c.data.augment = False
-        # 3,400 steps at lr 2e-3 (warmup 100) fit the 30 minutes where 4,000 at 1e-3 took 33.6;
-        # chosen on held-out episodes and validation seeds only (docs/learning.md 2.2)
-        c.optim.lr = 2e-3
+        # what makes this policy read the image (docs/learning.md 2.7-2.9): noise on the arm's x and
+        # y in the proprio token (about 1 cm and 2 cm: the last centimetres of an approach and a
+        # carry must come from the image; the height and the fingers stay exact, the lift needs
+        # them), each episode's first 8 frames shown 3 times (about half of each batch: the
+        # approach, where only the image tells the layouts apart), a low lr over 4,400 steps.
+        # Chosen on held-out episodes and validation seeds only: 98 of 144 validation episodes
+        # with ACT, stacking 16 of 24 (0 in every earlier recipe), docs/learning.md 2.9
+        c.data.proprio_noise = 0.15
+        c.data.proprio_noise_dims = "x,y"
+        c.data.head_frames = 8
+        c.data.head_repeat = 3
+        c.optim.lr = 5e-4
         c.optim.warmup_steps = 100
-        c.optim.total_steps = 3400
-        c.train.steps = 3400
+        c.optim.total_steps = 4400
+        c.train.steps = 4400
         c.train.save_every = 1000
         c.train.eval_every = 1000
         c.eval.episodes_per_task = 8

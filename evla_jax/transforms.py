@@ -33,6 +33,8 @@ from evla_jax.data.statistics import DatasetStatistics, save_statistics
 from evla_jax.types import Observation
 
 PROPRIO_DIM = 8
+# the proprio's dims (sim/kinematics.proprio): the eef position, its ZYX euler angles, the two fingers
+PROPRIO_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "finger_l", "finger_r")
 
 
 def _get(config, names, what):
@@ -53,7 +55,8 @@ def _device_batch(images, wrist, actions, proprio, ds_idx, rng, st, *, size, cfg
                   use_proprio, proprio_noise=0.0):
     """Loader arrays -> model inputs and targets. Images: augmented with `cfg` (training), else the
     eval centre crop of `scale` (what a restored policy sees; 1.0 = none). proprio_noise > 0
-    (training only): N(0, proprio_noise^2) added to the normalized proprio's normalized dims."""
+    (training only): N(0, proprio_noise^2) added to the normalized proprio's normalized dims;
+    proprio_noise is one std for every dim or a tuple of PROPRIO_DIM stds."""
     k_img, k_wrist = jax.random.split(rng)
 
     def image_path(x, key):
@@ -67,10 +70,23 @@ def _device_batch(images, wrist, actions, proprio, ds_idx, rng, st, *, size, cfg
     out["actions"], out["action_ids"] = a, bins.encode(a, vocab)
     out["proprio"] = (normalize(proprio, st["p_q01"][ds_idx], st["p_q99"][ds_idx], st["p_mask"][ds_idx])
                       if use_proprio else None)
-    if use_proprio and proprio_noise > 0:  # its own key: the image keys stay those of a run without it
+    if use_proprio and np.any(np.asarray(proprio_noise) > 0):  # its own key: the image keys stay a plain run's
         noise = jax.random.normal(jax.random.fold_in(rng, 7), out["proprio"].shape, jnp.float32)
-        out["proprio"] = out["proprio"] + proprio_noise * noise * st["p_mask"][ds_idx].astype(jnp.float32)
+        std = jnp.asarray(proprio_noise, jnp.float32)
+        out["proprio"] = out["proprio"] + std * noise * st["p_mask"][ds_idx].astype(jnp.float32)
     return out
+
+
+def proprio_noise_stds(std: float, dims: str = "") -> Union[float, Tuple[float, ...]]:
+    """config.data.proprio_noise / proprio_noise_dims -> PolicyTransform's proprio_noise: `std` on
+    every dim ("") or on the comma-separated dims named (PROPRIO_NAMES), 0 on the others."""
+    names = [d.strip() for d in dims.split(",") if d.strip()]
+    if not names:
+        return float(std)
+    bad = [d for d in names if d not in PROPRIO_NAMES]
+    if bad:
+        raise ValueError(f"proprio_noise_dims names {bad}, not proprio dims; use some of {', '.join(PROPRIO_NAMES)}")
+    return tuple(float(std) if n in names else 0.0 for n in PROPRIO_NAMES)
 
 
 @functools.partial(jax.jit, static_argnames=("size", "scale"))
@@ -97,12 +113,22 @@ class PolicyTransform:
     waypoint: bool = False  # the model's waypoint_head: emit the auxiliary target (loss.waypoint_weight)
     prompt: str = "openvla"  # the prompt layout (actions/tokenizer.py PROMPTS), the model config's
     # training only: the std of Gaussian noise on the normalized proprio (its normalized dims), so
-    # the arm's pose is known only roughly and the last centimetres must come from the image
-    proprio_noise: float = 0.0
+    # the arm's pose is known only roughly and the last centimetres must come from the image; one
+    # std for every dim, or one per dim (PROPRIO_NAMES order; `proprio_noise_stds` builds it)
+    proprio_noise: Union[float, Tuple[float, ...]] = 0.0
 
     def __post_init__(self):
-        if not (self.proprio_noise >= 0):
+        pn = self.proprio_noise
+        if isinstance(pn, (list, tuple, np.ndarray)):
+            pn = tuple(float(v) for v in np.ravel(pn))
+            if len(pn) != PROPRIO_DIM:
+                raise ValueError(f"proprio_noise has {len(pn)} stds; give one float or {PROPRIO_DIM} "
+                                 f"(one per proprio dim: {', '.join(PROPRIO_NAMES)})")
+        else:
+            pn = float(pn)
+        if not all(v >= 0 for v in np.atleast_1d(pn)):
             raise ValueError(f"proprio_noise={self.proprio_noise} must be >= 0 (the std, in normalized units)")
+        object.__setattr__(self, "proprio_noise", pn)
         st = self.statistics
         st = (st,) if isinstance(st, DatasetStatistics) else tuple(st)
         if not st:
@@ -192,7 +218,7 @@ class PolicyTransform:
         centre crop, no augmentation) with train_batch's targets. Held-out validation uses it."""
         return self._batch(batch, jax.random.PRNGKey(0), None)
 
-    def _batch(self, batch: dict, rng, augment, proprio_noise: float = 0.0) -> Tuple[Observation, dict]:
+    def _batch(self, batch: dict, rng, augment, proprio_noise=0.0) -> Tuple[Observation, dict]:
         actions = batch["actions"]
         b, k, d = actions.shape
         if (k, d) != (self.chunk, self.action_dim):
@@ -206,7 +232,7 @@ class PolicyTransform:
             batch["image"], batch.get("wrist_image") if self.use_wrist else None, actions,
             batch["proprio"] if self.use_proprio else None, jnp.asarray(ds_idx), rng, self._st,
             size=self.image_size, cfg=augment, scale=self.eval_crop_scale, vocab=self.vocab_size,
-            use_wrist=self.use_wrist, use_proprio=self.use_proprio, proprio_noise=float(proprio_noise))
+            use_wrist=self.use_wrist, use_proprio=self.use_proprio, proprio_noise=proprio_noise)
         tokens, mask, start = self.tokenize(batch["instruction"])
         obs = Observation(image=out["image"], tokens=tokens, token_mask=mask, action_start=start,
                           wrist_image=out["wrist_image"], proprio=out["proprio"])

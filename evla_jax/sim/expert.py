@@ -25,7 +25,18 @@ from evla_jax.sim import kinematics, layout as sim_layout, model as sim_model, t
 
 REACH_ABOVE, DESCEND, CLOSE, LIFT, CARRY, PLACE, RELEASE, RETREAT = range(8)
 PHASES = ("reach_above", "descend", "close", "lift", "carry", "place", "release", "retreat")
-CLOSE_STEPS, RELEASE_STEPS, STALL_STEPS = 4, 3, 40
+# CLOSE_STEPS: the steps the arm holds still after the close command before the next primitive.
+# The fingers close within one control step, so every held step after the first shows the same
+# arm and scene as the one before it: a policy that sees one frame gets one observation labelled
+# "stay" and then "lift", and learns to stay (docs/learning.md 2.9; the expert held 4 steps until
+# version 2). 0: the lift starts on the step after the close command, from the first frame whose
+# fingers are closed. The drawers keep one held step: pulling at once lost the handle in 3 of 16
+# open_drawer episodes (32 of 32 with one), at the cost of one frame seen twice (the pull's first).
+CLOSE_STEPS, DRAWER_CLOSE_STEPS, RELEASE_STEPS, STALL_STEPS = 0, 1, 3, 40
+# Bumped whenever the expert's behaviour (and so its recorded labels) changes; collected datasets
+# record it (training/pipeline.collect_record) so a run never trains on an older expert's episodes.
+# 2: CLOSE_STEPS 4 -> 0 (drawers 1).
+VERSION = 2
 # per free body (FREE_BODIES order): the yaw period of its grasp (a cube looks the same every
 # quarter turn), and whether it is round (any yaw grasps: keep the wrist still)
 GRASP_PERIOD = np.array([np.pi / 2 if b in ("block", "block2", "d_cube") else np.pi for b in sim_model.FREE_BODIES],
@@ -129,7 +140,8 @@ def act(task, es: ExpertState, qpos, q_cmd, layout: sim_layout.Layout):
     dist_cmd, dist_meas = jnp.linalg.norm(err), jnp.linalg.norm(target - p_meas)
     tol = jnp.where((phase == DESCEND) | (phase == PLACE), 0.004, 0.012)
     reached = (dist_cmd < tol) & (dist_meas < tol + 0.008)
-    timed = jnp.select([phase == CLOSE, phase == RELEASE], [es.phase_t >= CLOSE_STEPS, es.phase_t >= RELEASE_STEPS],
+    close_steps = jnp.where(drawer, DRAWER_CLOSE_STEPS, CLOSE_STEPS)
+    timed = jnp.select([phase == CLOSE, phase == RELEASE], [es.phase_t >= close_steps, es.phase_t >= RELEASE_STEPS],
                        es.phase_t >= STALL_STEPS)
     advance = jnp.where((phase == CLOSE) | (phase == RELEASE), timed, reached | timed)
     nxt = jnp.where(advance, phase + 1, phase)

@@ -183,10 +183,13 @@ COLLECT_RECORD = "collect_options.json"  # beside the version folder of a collec
 def collect_record(config) -> dict:
     """What decides the episodes of a collected dataset: kept beside it (COLLECT_RECORD), so a run
     whose config asks for other episodes does not silently train on these."""
+    from evla_jax.sim import expert
+
     c = config.collect
     return dict(suite=str(c.suite), tasks=str(c.get("tasks") or ""), episodes=int(c.episodes),
                 val_episodes=int(c.get("val_episodes", 0)), image_size=int(c.image_size),
-                wrist=bool(c.get("wrist", False)), seed=int(config.seed), **_collect_options(c))
+                wrist=bool(c.get("wrist", False)), seed=int(config.seed), expert=expert.VERSION,
+                **_collect_options(c))
 
 
 def _check_collect_record(path: str, wanted: dict) -> None:
@@ -346,7 +349,7 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
         return {"train": result}
 
     from evla_jax.data.statistics import save_statistics
-    from evla_jax.transforms import PolicyTransform
+    from evla_jax.transforms import PolicyTransform, proprio_noise_stds
 
     names = _dataset_names(config)
     kind = config.data.get("source", "rlds")
@@ -398,7 +401,8 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
         raise ValueError(f"config.data.source={kind!r}: use 'rlds' (datasets on disk) or 'memory' "
                          f"(episodes collected in RAM, no TensorFlow)")
     overrides = {} if config.data.augment else {"augment": None}
-    overrides["proprio_noise"] = float(config.data.get("proprio_noise", 0.0))
+    overrides["proprio_noise"] = proprio_noise_stds(float(config.data.get("proprio_noise", 0.0)),
+                                                    str(config.data.get("proprio_noise_dims", "")))
     transform = PolicyTransform.from_config(mcfg, stats, tokenizer, **overrides)
     transform.check_datasets([n for n, _ in names])
     source = TransformSource(make_iterator, transform, config.seed, kind=kind)

@@ -163,3 +163,31 @@ def test_proprio_noise_is_training_only(setup):
     np.testing.assert_array_equal(np.asarray(noisy.eval_batch(batch)[0].proprio), np.asarray(tr.eval_batch(batch)[0].proprio))
     with pytest.raises(ValueError, match="proprio_noise"):
         dataclasses.replace(tr, proprio_noise=-0.1)
+
+
+def test_proprio_noise_per_dim(setup):
+    """proprio_noise as one std per dim (proprio_noise_stds(s, "x,y")): the named dims get N(0, s^2),
+    the others stay exact; bad names and a wrong count are refused by name."""
+    from evla_jax.transforms import PROPRIO_NAMES, proprio_noise_stds
+
+    tr, _, batch = setup
+    stds = proprio_noise_stds(0.2, "x,y")
+    assert stds == (0.2, 0.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0) and proprio_noise_stds(0.2, "") == 0.2
+    noisy = dataclasses.replace(tr, proprio_noise=list(stds))
+    assert noisy.proprio_noise == stds  # stored as a hashable tuple (a static jit argument)
+    key = jax.random.key(5)
+    diff = np.asarray(noisy.train_batch(batch, key)[0].proprio) - np.asarray(tr.train_batch(batch, key)[0].proprio)
+    np.testing.assert_array_equal(diff[:, 2:], 0.0)
+    assert 0.1 < diff[:, :2].std() < 0.3
+    # the same key with one std for all: the x, y noise is the same draw
+    every = dataclasses.replace(tr, proprio_noise=0.2)
+    d_all = np.asarray(every.train_batch(batch, key)[0].proprio) - np.asarray(tr.train_batch(batch, key)[0].proprio)
+    np.testing.assert_allclose(diff[:, :2], d_all[:, :2], atol=1e-6)
+    assert np.abs(d_all[:, 2:]).max() > 0
+    with pytest.raises(ValueError, match="finger_l"):
+        proprio_noise_stds(0.2, "x,height")
+    with pytest.raises(ValueError, match="8"):
+        dataclasses.replace(tr, proprio_noise=(0.1, 0.1))
+    with pytest.raises(ValueError, match=">= 0"):
+        dataclasses.replace(tr, proprio_noise=(0.1,) * 7 + (-0.1,))
+    assert len(PROPRIO_NAMES) == 8

@@ -147,3 +147,38 @@ def test_exec_noise_perturbs_what_is_executed_not_what_is_recorded():
     assert runs[0.01][1].mean() >= 0.75  # the expert still brings most episodes home
     with pytest.raises(ValueError, match="exec_noise"):
         collect.collect([task], 1, None, exec_noise=-0.01)
+
+
+@pytest.mark.parametrize("task_name,allowed", [("pick_block_away", 0), ("stack_block_on_block2", 0),
+                                               ("open_drawer", 1)])
+def test_no_observation_repeats_with_another_label(task_name, allowed):
+    """A policy that sees one frame can imitate the expert only if the expert's action is a
+    function of what that frame shows. A timed pause breaks it: after the fingers close (within
+    one control step) a still arm and a still scene look the same at every step of the pause, so
+    the same observation is labelled "stay" several times and then "lift"; the conditional median
+    (L1) and mode (CE) of those labels is "stay", a fixed point the learned policy never leaves
+    (docs/learning.md 2.9: the policy crept up at 0.4-2.3 mm a step where the expert lifts 27).
+    Checked on the recorded episodes: consecutive frames whose proprio (to 1 mm / 1 mrad, about 0.05
+    in normalized units) and image (to 2 of 255) agree carry the same translation (to 2 mm) and
+    gripper label; the drawers keep one held step (sim/expert.py DRAWER_CLOSE_STEPS), so one such
+    pair an episode there."""
+    import jax
+
+    task = tasks.get_task(task_name)
+    env = cpu_env.CpuEnv(task, 4, image_size=32)
+    try:
+        succ, eps = collect.run_batch(env, jax.random.key(11))
+    finally:
+        env.close()
+    assert succ.all(), f"the expert failed {task_name} on {int((~succ).sum())} of 4 episodes"
+    aliased = []
+    for i, ep in enumerate(eps):
+        s, img, a = ep["state"], ep["image"].astype(int), ep["action"]
+        for t in range(len(a) - 1):
+            same_obs = (np.abs(s[t + 1] - s[t]).max() < 1e-3) and (np.abs(img[t + 1] - img[t]).max() <= 2)
+            other_label = (np.abs(a[t + 1, :3] - a[t, :3]).max() > 2e-3) or (a[t + 1, 6] != a[t, 6])
+            if same_obs and other_label:
+                aliased.append((i, t, a[t, [2, 6]].round(3).tolist(), a[t + 1, [2, 6]].round(3).tolist()))
+    worst = max([sum(1 for e in aliased if e[0] == i) for i in range(len(eps))])
+    assert worst <= allowed, (f"{task_name}: one observation, two labels (episode, step, (dz, grip) then "
+                              f"(dz, grip)): {aliased}")

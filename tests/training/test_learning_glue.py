@@ -395,6 +395,14 @@ def test_train_from_config_seeds_augmentation_and_disjoint_layouts(recorder, mon
     _, got2 = _wire(c2, monkeypatch)
     assert got2["source"].transform.augment is None and got2["source"].transform.proprio_noise == 0.0
 
+    c3 = _sim_config("debug", tmp_path / "xy")
+    c3.collect.tasks = "open_drawer"
+    c3.data.proprio_noise = 0.1
+    c3.data.proprio_noise_dims = "x,y"
+    _, got3 = _wire(c3, monkeypatch)
+    assert got3["source"].transform.proprio_noise == (0.1, 0.1) + (0.0,) * 6, \
+        "config.data.proprio_noise_dims does not reach the transform"
+
 
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_layouts_of_the_three_seed_streams_are_disjoint(variant, recorder, tmp_path):
@@ -474,6 +482,14 @@ def test_a_collected_dataset_keeps_its_options_and_refuses_other_ones(monkeypatc
     assert made == []
     c.collect.exec_noise = 0.01
     with pytest.raises(ValueError, match=r"exec_noise 0\.0 there, 0\.01 in the config"):
+        pipeline.ensure_sim_dataset(c, log=lambda s: None)
+    c.collect.exec_noise = 0.0
+    # episodes of an older expert (other labels) are refused by name too
+    from evla_jax.sim import expert
+    assert rec["expert"] == expert.VERSION
+    with open(os.path.join(path, pipeline.COLLECT_RECORD), "w") as fh:
+        json.dump(dict(rec, expert=expert.VERSION - 1), fh)
+    with pytest.raises(ValueError, match=rf"expert {expert.VERSION - 1} there, {expert.VERSION} in the config"):
         pipeline.ensure_sim_dataset(c, log=lambda s: None)
     os.remove(os.path.join(path, pipeline.COLLECT_RECORD))  # a dataset from before the record: taken
     pipeline.ensure_sim_dataset(c, log=lambda s: None)
