@@ -12,13 +12,10 @@ source benchmarks/gpu_setup.sh
 export XLA_PYTHON_CLIENT_PREALLOCATE=false PYTHONUNBUFFERED=1
 mkdir -p "$OUT/cpu" "$OUT/gpu"
 A_S=${A_S:-500}; B_S=${B_S:-540}
-# the default, and the recipe whose policy reads the image (docs/learning.md 2.7-2.8) with the word
-# tokenizer at 5,000 steps (82/144 on validation seeds on the CPU) and 10,000 steps
-W="model.tokenizer=builtin:words model.overrides.vocab_size=572 model.overrides.max_tokens=76"
-P="data.proprio_noise=0.15 data.head_frames=8 data.head_repeat=3 optim.lr=5e-4"
-A_VARIANTS=${A_VARIANTS:-"default: ; \
-wpn_h8_5k: $W $P train.steps=5000 optim.total_steps=5000 train.time_budget_s=150 ; \
-wpn_h8_10k: $W $P train.steps=10000 optim.total_steps=10000 train.time_budget_s=170"}
+# the default (since 2026-12-18: expert v2, words, x/y proprio noise, first 8 frames x3, lr 5e-4,
+# 4,400 steps: 98 of 144 validation episodes on the CPU, docs/learning.md 2.9) and it at 10,000 steps
+A_VARIANTS=${A_VARIANTS:-"default: train.time_budget_s=150 ; \
+default_10k: train.steps=10000 optim.total_steps=10000 train.time_budget_s=200"}
 B_VARIANTS=${B_VARIANTS:-"small: train.steps=6000 optim.total_steps=6000 train.time_budget_s=190 train.eval_every=1500 train.eval_episodes=2"}
 [ "$A_S" -gt 0 ] && timeout $((A_S + 10)) python benchmarks/learning_sweep.py --out "$OUT/cpu" --work /tmp/lw_cpu --base cpu --episodes 46 \
   --val_episodes 3 --eval_episodes ${A_EVAL:-12} --eval_num_envs 72 --num_envs 48 --total_s $A_S --backend cpu \
