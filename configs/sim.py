@@ -114,9 +114,21 @@ def get_config(variant: str = "cpu"):
         c.eval.ensembler = "act_temporal"
     elif variant == "gpu":
         # the `small` model (42M) at 112 px on the whole in-distribution suite, with augmentation;
-        # the bare prompt as on the CPU (a shorter sequence: 116 text tokens + 64 patches + proprio)
+        # the bare prompt in the word tokenizer as on the CPU (76 text positions: the instruction
+        # and the 56 action slots; + 64 patches + proprio)
         c.model.overrides.prompt = "bare"
-        c.model.overrides.max_tokens = 116
+        c.model.tokenizer = "builtin:words"
+        c.model.overrides.max_tokens = 76
+        c.model.overrides.vocab_size = 572
+        # what made the CPU default read its image (docs/learning.md 2.7-2.9), carried over as is:
+        # x/y noise in the proprio token, each episode's first 8 frames shown 3 times, and ACT's
+        # temporal ensembling at evaluation. Chosen on the CPU model; unmeasured on this one (no
+        # GPU has come since 2026-12-17)
+        c.data.proprio_noise = 0.15
+        c.data.proprio_noise_dims = "x,y"
+        c.data.head_frames = 8
+        c.data.head_repeat = 3
+        c.eval.ensembler = "act_temporal"
         c.collect.episodes = 150
         c.collect.val_episodes = 3
         c.collect.num_envs = 51  # 150 + 3 = 3 batches of 51
