@@ -8,7 +8,8 @@
 Stages (--tables, in this order):
   iv          the six ensemblers on the in-distribution suite, >= 500 episodes per cell by default
   iii         AdaHorizon on ood_tasks, ood_environments, static and dynamic distractors (>= 200
-              each); the in-distribution row is Table IV's AdaHorizon cell (same policy, seeds)
+              each); the in-distribution row is Table IV's AdaHorizon cell (same policy, seeds);
+              --iii_ensemblers adds others on the same episodes (e.g. adahorizon,cont)
   thresholds  the Calibrator (evla_jax/actions/calibrate.py) on VALIDATION seeds, then the grid
               threshold x replan threshold x min_actions (+ the Calibrator's pick) on the
               evaluation seeds; the threshold is a per-env state row of one compiled program, each
@@ -66,6 +67,9 @@ def parse_args(argv=None):
     p.add_argument("--episodes_per_task", type=int, default=None,
                    help="Table IV (and quality) episodes per task and cell (default: >= --iv_min / tasks)")
     p.add_argument("--iii_episodes_per_task", type=int, default=None)
+    p.add_argument("--iii_ensemblers", default="adahorizon",
+                   help="Table III's ensemblers (AdaHorizon, the paper's, by default; e.g. adahorizon,cont adds "
+                        "the continuous chunk on the same episodes, paired with AdaHorizon)")
     p.add_argument("--thr_episodes_per_task", type=int, default=None)
     p.add_argument("--calib_episodes_per_task", type=int, default=None)
     p.add_argument("--quality_episodes_per_task", type=int, default=None)
@@ -133,6 +137,18 @@ def run_info(run: str, step):
     finally:
         ck.close()
     return step, cfg, steps
+
+
+def _iii_ensemblers(spec: str) -> list[str]:
+    """--iii_ensemblers as names, AdaHorizon first; an unknown name is an error naming the known ones."""
+    from evla_jax.actions import ensemblers
+
+    names = [x.strip() for x in spec.split(",") if x.strip()]
+    bad = [n for n in names if n not in ensemblers.NAMES]
+    if not names or bad:
+        raise SystemExit(f"--iii_ensemblers {spec!r}: {'unknown ' + ', '.join(bad) if bad else 'empty'}; "
+                         f"use names of {', '.join(ensemblers.NAMES)}")
+    return sorted(dict.fromkeys(names), key=lambda n: n != "adahorizon")
 
 
 def _per_task(explicit, target, n_tasks):
@@ -277,12 +293,15 @@ def main(argv=None):
         complete["iv"] = stage("iv", final, units, "iv")
     if "iii" in a.tables:
         ok = True
-        for suite in (OOD if "iv" in a.tables else ("in_distribution",) + OOD):
-            names = promptable(final, suite, ev.suite_task_names(suite, tasks))
-            units = ev.plan("iii", final, suite, names, mk(["adahorizon"]),
-                            _per_task(a.iii_episodes_per_task, a.iii_min, len(names)), a.num_envs, seed0,
-                            True) if names else []
-            ok = stage("iii", final, units, "iii") and ok
+        # one plan per ensembler (AdaHorizon's units, and a log resumed from an AdaHorizon-only run,
+        # stay valid when another is added); the same seeds, so the ensemblers pair episode by episode
+        for ens in _iii_ensemblers(a.iii_ensemblers):
+            for suite in (OOD if "iv" in a.tables else ("in_distribution",) + OOD):
+                names = promptable(final, suite, ev.suite_task_names(suite, tasks))
+                units = ev.plan("iii", final, suite, names, mk([ens]),
+                                _per_task(a.iii_episodes_per_task, a.iii_min, len(names)), a.num_envs, seed0,
+                                True) if names else []
+                ok = stage("iii" if ens == "adahorizon" else f"iii+{ens}", final, units, "iii") and ok
         complete["iii"] = ok
     if "thresholds" in a.tables:
         cal = ev.plan("calibrate", final, "in_distribution", tasks, mk(["adahorizon"]),

@@ -123,24 +123,44 @@ def table_iv(records: Sequence[dict], checkpoint: str) -> tuple[str, dict]:
     return "\n".join(rows), data
 
 
-def table_iii(records: Sequence[dict], checkpoint: str) -> tuple[str, dict]:
-    """AdaHorizon per Table III suite; the in-distribution row from stage iii if it ran there,
-    else Table IV's AdaHorizon cell (the same policy and seeds)."""
+def table_iii(records: Sequence[dict], checkpoint: str, cell: str = REF) -> tuple[str, dict]:
+    """One ensembler (`cell`, AdaHorizon by default) per Table III suite; the in-distribution row
+    from stage iii if it ran there, else Table IV's cell of the same ensembler (the same policy and
+    seeds). For a cell other than AdaHorizon a column pairs it with AdaHorizon on the same episodes
+    of stage iii (McNemar), where both ran."""
     data = {}
     for suite in PAPER_III:
-        recs = [r for r in records if r["stage"] == "iii" and r["checkpoint"] == checkpoint and r["suite"] == suite]
+        recs = [r for r in records if r["stage"] == "iii" and r["checkpoint"] == checkpoint and r["suite"] == suite
+                and r["cell"] == cell]
         if not recs and suite == "in_distribution":
-            recs = [r for r in records if r["stage"] == "iv" and r["checkpoint"] == checkpoint and r["cell"] == REF]
+            recs = [r for r in records if r["stage"] == "iv" and r["checkpoint"] == checkpoint and r["cell"] == cell]
         if recs:
             data[suite] = dict(cell_stats(recs), paper=PAPER_III[suite])
+            if cell != REF:
+                pool = [r for r in records if r["stage"] == recs[0]["stage"] and r["checkpoint"] == checkpoint
+                        and r["suite"] == suite and r["cell"] in (cell, REF)]
+                pt = paired(pool, cell, REF)
+                data[suite]["paired_vs_adahorizon"] = pt if pt["pairs"] else None
     base = data.get("in_distribution")
-    rows = ["| suite | twin success % [95% Wilson] | n | twin Δ vs in-distribution (pp) | paper % | paper Δ (pp) |",
-            "|---|---|---|---|---|---|"]
+    vs = cell != REF
+    rows = ["| suite | twin success % [95% Wilson] | n | twin Δ vs in-distribution (pp) | paper % | paper Δ (pp) |"
+            + (" McNemar p vs AdaHorizon (this-only / AdaHorizon-only wins) |" if vs else ""),
+            "|---|---|---|---|---|---|" + ("---|" if vs else "")]
     for suite, s in data.items():
         d = "" if base is None or suite == "in_distribution" else f"{100 * (s['rate'] - base['rate']):+.1f}"
         pd = "" if suite == "in_distribution" else f"{PAPER_III[suite] - PAPER_III['in_distribution']:+.1f}"
-        rows.append(f"| {suite} | {_pct(s)} | {s['episodes']} | {d} | {PAPER_III[suite]:.1f} | {pd} |")
+        row = f"| {suite} | {_pct(s)} | {s['episodes']} | {d} | {PAPER_III[suite]:.1f} | {pd} |"
+        if vs:
+            pt = s.get("paired_vs_adahorizon")
+            row += (f" {_p(pt['p'])} ({pt['a_only']} / {pt['b_only']} of {pt['pairs']} pairs) |" if pt else " - |")
+        rows.append(row)
     return "\n".join(rows), data
+
+
+def iii_cells(records: Sequence[dict], checkpoint: str) -> list[str]:
+    """The ensemblers stage iii ran at `checkpoint`, AdaHorizon first."""
+    cells = {r["cell"] for r in records if r["stage"] == "iii" and r["checkpoint"] == checkpoint}
+    return sorted(cells, key=lambda c: (c != REF, c))
 
 
 def _sweep_points(records: Sequence[dict], checkpoint: str) -> list[dict]:
@@ -259,10 +279,14 @@ def make_report(records: Sequence[dict], out_dir: str, final: str | None = None,
         md += [f"- {k}: {v}" for k, v in meta.items()] + [""]
     iv, iv_d = table_iv(records, final)
     iii, iii_d = table_iii(records, final)
+    iii_more = {c: table_iii(records, final, c) for c in iii_cells(records, final) if c != REF}
     thr, pts = table_thresholds(records, final)
     q, q_d = table_quality(records)
     md += ["## Table IV: ensemblers, in-distribution suite (paired episodes)", "", iv if iv_d else "(not run)", "",
-           "## Table III: generalization (AdaHorizon)", "", iii if iii_d else "(not run)", "",
+           "## Table III: generalization (AdaHorizon)", "", iii if iii_d else "(not run)", ""]
+    for c, (t, _) in iii_more.items():
+        md += [f"## Table III with {PAPER_IV_NAMES.get(c, c)}", "", t, ""]
+    md += [
            "## AdaHorizon thresholds", "", thr if pts else "(not run)", ""]
     png = plot_pareto(pts, os.path.join(out_dir, "pareto.png"), f"AdaHorizon grid, {final}") if pts else None
     if png:
@@ -272,5 +296,5 @@ def make_report(records: Sequence[dict], out_dir: str, final: str | None = None,
     os.chmod(write_text(os.path.join(out_dir, "report.md"), text), 0o644)
     if png:
         os.chmod(png, 0o644)
-    return {"checkpoint": final, "iv": iv_d, "iii": iii_d, "thresholds": pts, "quality": q_d, "markdown": text,
+    return {"checkpoint": final, "iv": iv_d, "iii": iii_d, "iii_by_ensembler": {c: d for c, (_, d) in iii_more.items()}, "thresholds": pts, "quality": q_d, "markdown": text,
             "pareto_png": png}

@@ -191,6 +191,40 @@ def test_report_numbers_from_a_hand_made_log(tmp_path):
         assert f.read(8) == b"\x89PNG\r\n\x1a\n"
 
 
+def test_table_iii_with_a_second_ensembler_is_its_own_table_paired_with_adahorizon(tmp_path):
+    """Stage iii with AdaHorizon and cont on the same episodes: AdaHorizon's Table III counts its
+    own episodes only, cont's table takes its in-distribution row from Table IV's cont cell, and
+    its McNemar column pairs it with AdaHorizon episode by episode."""
+    ada = [1, 1, 0, 0, 0, 0]  # 2 / 6 on ood_tasks
+    cont = [1, 1, 1, 1, 0, 1]  # 5 / 6: cont-only wins 3 (eps 2, 3, 5), AdaHorizon-only 0
+    recs = []
+    for e in range(6):
+        recs.append(_rec("iii", "step_200", "adahorizon", "ood_tasks", "u", 9, e, ada[e]))
+        recs.append(_rec("iii", "step_200", "cont", "ood_tasks", "u", 9, e, cont[e]))
+    for e in range(10):
+        recs.append(_rec("iv", "step_200", "adahorizon", "in_distribution", "t", 9, e, e < 8))
+        recs.append(_rec("iv", "step_200", "cont", "in_distribution", "t", 9, e, e < 9))
+    _write(tmp_path, recs)
+    got = er.make_report(ev.read_records(str(tmp_path)), str(tmp_path))
+    assert got["iii"]["ood_tasks"]["episodes"] == 6 and got["iii"]["ood_tasks"]["rate"] == pytest.approx(2 / 6)
+    c = got["iii_by_ensembler"]["cont"]
+    assert c["in_distribution"]["episodes"] == 10 and c["in_distribution"]["rate"] == 0.9
+    assert c["ood_tasks"]["rate"] == pytest.approx(5 / 6)
+    assert c["ood_tasks"]["paired_vs_adahorizon"] == {"pairs": 6, "a_only": 3, "b_only": 0, "p": pytest.approx(0.25)}
+    md = got["markdown"]
+    assert "## Table III with Cont-L1 (whole chunk)" in md
+    assert "| ood_tasks | 83.3 [43.6, 97.0] | 6 | -6.7 | 90.0 | -10.0 | 0.250 (3 / 0 of 6 pairs) |" in md
+    assert "| ood_tasks | 33.3 [9.7, 70.0] | 6 | -46.7 | 90.0 | -10.0 |" in md  # AdaHorizon's, its own six
+
+
+def test_iii_ensemblers_are_checked_and_adahorizon_comes_first():
+    from benchmarks import evidence as script
+
+    assert script._iii_ensemblers("cont,adahorizon,cont") == ["adahorizon", "cont"]
+    with pytest.raises(SystemExit, match="unknown foo"):
+        script._iii_ensemblers("adahorizon,foo")
+
+
 def test_grid_cells_and_the_calibrators_pick():
     cells = ev.grid_cells([0.01, 0.03], [0.06], [2, 4], calibrated=(0.041234, 0.09))
     assert len(cells) == 5
