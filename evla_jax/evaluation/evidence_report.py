@@ -207,9 +207,11 @@ def table_thresholds(records: Sequence[dict], checkpoint: str) -> tuple[str, lis
     return "\n".join(rows), pts
 
 
-def plot_pareto(points: Sequence[dict], path: str, title: str = "") -> str | None:
+def plot_pareto(points: Sequence[dict], path: str, title: str = "", others: dict | None = None) -> str | None:
     """Success against policy calls per episode, one marker per grid point (marker: min_actions),
-    the Pareto front as a line, the paper's default and the Calibrator's pick marked."""
+    the Pareto front as a line, the paper's default and the Calibrator's pick marked. `others`
+    (ensembler -> cell_stats, e.g. Table IV's cells of the same checkpoint) are drawn in grey
+    beside the grid, as reference points: the same policy on other episodes of the evaluation seeds."""
     if not points:
         return None
     import matplotlib
@@ -238,6 +240,14 @@ def plot_pareto(points: Sequence[dict], path: str, title: str = "") -> str | Non
         if p["calibrated"]:
             ax.plot(p["calls_per_episode"], 100 * p["rate"], "D", ms=11, mfc="none", mec="tab:green", mew=1.5,
                     label=f"Calibrator ({p['threshold']:g} / {p['replan_threshold']:g} / 4)")
+    for c, st in (others or {}).items():
+        x, y = st["calls_per_episode"], 100 * st["rate"]
+        lo, hi = 100 * st["ci95"][0], 100 * st["ci95"][1]
+        ax.errorbar([x], [y], yerr=[[y - lo], [hi - y]], fmt="x", color="0.45", ms=6, capsize=2)
+        ax.annotate(c, (x, y), fontsize=6, color="0.3",
+                    xytext=(4, -8), textcoords="offset points")
+    if others:
+        ax.plot([], [], "x", color="0.45", label="Table IV cells (same policy; their own episodes)")
     for m, s in markers.items():
         ax.plot([], [], s, color="tab:blue", label=f"min_actions {m}")
     ax.set_xlabel("policy calls per episode (mean)")
@@ -288,7 +298,8 @@ def make_report(records: Sequence[dict], out_dir: str, final: str | None = None,
         md += [f"## Table III with {PAPER_IV_NAMES.get(c, c)}", "", t, ""]
     md += [
            "## AdaHorizon thresholds", "", thr if pts else "(not run)", ""]
-    png = plot_pareto(pts, os.path.join(out_dir, "pareto.png"), f"AdaHorizon grid, {final}") if pts else None
+    png = plot_pareto(pts, os.path.join(out_dir, "pareto.png"), f"AdaHorizon grid, {final}",
+                      others={c: d for c, d in iv_d.items() if c != REF}) if pts else None
     if png:
         md += ["![Pareto: success against policy calls](pareto.png)", ""]
     md += ["## Table IV at several checkpoints", "", q if len(q_d) > 1 else "(one checkpoint only)", ""]
