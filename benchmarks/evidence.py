@@ -295,12 +295,13 @@ def main(argv=None):
         ok = True
         # one plan per ensembler (AdaHorizon's units, and a log resumed from an AdaHorizon-only run,
         # stay valid when another is added); the same seeds, so the ensemblers pair episode by episode
+        suites = OOD if "iv" in a.tables else ("in_distribution",) + OOD
+        names = {suite: promptable(final, suite, ev.suite_task_names(suite, tasks)) for suite in suites}
         for ens in _iii_ensemblers(a.iii_ensemblers):
-            for suite in (OOD if "iv" in a.tables else ("in_distribution",) + OOD):
-                names = promptable(final, suite, ev.suite_task_names(suite, tasks))
-                units = ev.plan("iii", final, suite, names, mk([ens]),
-                                _per_task(a.iii_episodes_per_task, a.iii_min, len(names)), a.num_envs, seed0,
-                                True) if names else []
+            for suite in suites:
+                units = ev.plan("iii", final, suite, names[suite], mk([ens]),
+                                _per_task(a.iii_episodes_per_task, a.iii_min, len(names[suite])), a.num_envs,
+                                seed0, True) if names[suite] else []
                 ok = stage("iii" if ens == "adahorizon" else f"iii+{ens}", final, units, "iii") and ok
         complete["iii"] = ok
     if "thresholds" in a.tables:

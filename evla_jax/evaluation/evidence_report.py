@@ -137,9 +137,8 @@ def table_iii(records: Sequence[dict], checkpoint: str, cell: str = REF) -> tupl
         if recs:
             data[suite] = dict(cell_stats(recs), paper=PAPER_III[suite])
             if cell != REF:
-                pool = [r for r in records if r["stage"] == recs[0]["stage"] and r["checkpoint"] == checkpoint
-                        and r["suite"] == suite and r["cell"] in (cell, REF)]
-                pt = paired(pool, cell, REF)
+                pt = paired([r for r in records if r["stage"] == recs[0]["stage"] and r["checkpoint"] == checkpoint
+                             and r["suite"] == suite], cell, REF)
                 data[suite]["paired_vs_adahorizon"] = pt if pt["pairs"] else None
     base = data.get("in_distribution")
     vs = cell != REF
@@ -296,8 +295,7 @@ def make_report(records: Sequence[dict], out_dir: str, final: str | None = None,
            "## Table III: generalization (AdaHorizon)", "", iii if iii_d else "(not run)", ""]
     for c, (t, _) in iii_more.items():
         md += [f"## Table III with {PAPER_IV_NAMES.get(c, c)}", "", t, ""]
-    md += [
-           "## AdaHorizon thresholds", "", thr if pts else "(not run)", ""]
+    md += ["## AdaHorizon thresholds", "", thr if pts else "(not run)", ""]
     png = plot_pareto(pts, os.path.join(out_dir, "pareto.png"), f"AdaHorizon grid, {final}",
                       others={c: d for c, d in iv_d.items() if c != REF}) if pts else None
     if png:
@@ -307,5 +305,5 @@ def make_report(records: Sequence[dict], out_dir: str, final: str | None = None,
     os.chmod(write_text(os.path.join(out_dir, "report.md"), text), 0o644)
     if png:
         os.chmod(png, 0o644)
-    return {"checkpoint": final, "iv": iv_d, "iii": iii_d, "iii_by_ensembler": {c: d for c, (_, d) in iii_more.items()}, "thresholds": pts, "quality": q_d, "markdown": text,
-            "pareto_png": png}
+    return {"checkpoint": final, "iv": iv_d, "iii": iii_d, "iii_by_ensembler": {c: d for c, (_, d) in iii_more.items()},
+            "thresholds": pts, "quality": q_d, "markdown": text, "pareto_png": png}
