@@ -101,6 +101,15 @@ def main(argv=None):
                     help="rollout path of the checks and evaluations (cpu: MuJoCo C + the policy on the device; "
                          "mjx compiles once per task, ~90 s each on an H200)")
     ap.add_argument("--copy_curves", action="store_true", help="copy each variant's learning_curve.png to --out")
+    ap.add_argument("--eval_suites", default="real",
+                    help="suites of the closed-loop check on validation seeds, e.g. real,ood_env,ood_tasks: "
+                         "each but ood_tasks runs --eval_tasks (default: the base config's tasks) in its "
+                         "conditions; ood_tasks runs its own tasks")
+    ap.add_argument("--eval_tasks", default="", help="tasks of the in-distribution-derived suites (default: "
+                                                     "the base config's collect.tasks or the suite)")
+    ap.add_argument("--blind", action="store_true",
+                    help="also the blind control on the 'real' suite (each image from another layout of the task)")
+    ap.add_argument("--save_run", default="", help="variant whose run folder (last checkpoint) is tarred to --out")
     a = ap.parse_args(argv)
     t_start = time.monotonic()
     variants = parse_variants(a.variants)
@@ -122,26 +131,40 @@ def main(argv=None):
     if a.tasks:
         with base.collect.unlocked():
             base.collect.tasks = a.tasks
-    tasks = pipeline._collect_tasks(base)
-    size = int(base.collect.image_size)
+    base_tasks = [t.name for t in pipeline._collect_tasks(base)]
+    eval_tasks = a.eval_tasks.split(",") if a.eval_tasks else base_tasks
     name = base.data.datasets[0][0]
     episodes = a.episodes or int(base.collect.episodes)
+    datasets: dict = {}  # the expert's episodes, once per distinct collection (variants may change it)
 
-    t0 = time.monotonic()
-    train = MemoryDataset(name, image_size=size)
-    rep = collect.collect(tasks, episodes, train, image_size=size, num_envs=min(a.num_envs, episodes),
-                          seed=int(base.seed), order="round" if a.collect_s else "task",
-                          budget_s=a.collect_s or None, nthread=os.cpu_count(), progress=False,
-                          parallel_compile=True, log=print)
-    val = MemoryDataset(name, image_size=size)
-    collect.collect(tasks, a.val_episodes, val, image_size=size, num_envs=min(a.num_envs, episodes),
-                    seed=pipeline.val_seed(base), nthread=os.cpu_count(), progress=False, pad_batches=True)
-    results["collect"] = {"seconds": round(time.monotonic() - t0, 1), "train_episodes": train.num_episodes,
-                          "train_steps": train.num_steps, "val_episodes": val.num_episodes,
-                          "expert": {k: v["rate"] for k, v in rep["tasks"].items()}}
-    print(f"collected {train.num_episodes} training episodes ({train.num_steps} frames) and "
-          f"{val.num_episodes} validation episodes in {results['collect']['seconds']} s", flush=True)
-    write_json(path, results)
+    def collected(c):
+        """(train, val) episodes of config c's collection (its tasks, look, image size), collected once."""
+        tasks = pipeline._collect_tasks(c)
+        size = int(c.collect.image_size)
+        key = (tuple((t.name, int(t.appearance)) for t in tasks), size, bool(c.collect.get("wrist", False)))
+        if key in datasets:
+            return datasets[key]
+        t0 = time.monotonic()
+        wrist = bool(c.collect.get("wrist", False))
+        train = MemoryDataset(name, image_size=size, wrist=wrist)
+        rep = collect.collect(tasks, episodes, train, image_size=size, num_envs=min(a.num_envs, episodes),
+                              wrist=wrist, seed=int(c.seed), order="round" if a.collect_s else "task",
+                              budget_s=a.collect_s or None, nthread=os.cpu_count(), progress=False,
+                              parallel_compile=True, log=print)
+        val = MemoryDataset(name, image_size=size, wrist=wrist)
+        collect.collect(tasks, a.val_episodes, val, image_size=size, num_envs=min(a.num_envs, episodes),
+                        wrist=wrist, seed=pipeline.val_seed(c), nthread=os.cpu_count(), progress=False,
+                        pad_batches=True)
+        info = {"seconds": round(time.monotonic() - t0, 1), "train_episodes": train.num_episodes,
+                "train_steps": train.num_steps, "val_episodes": val.num_episodes, "key": str(key),
+                "expert": {k: v["rate"] for k, v in rep["tasks"].items()}}
+        results.setdefault("collect", []).append(info)
+        print(f"collected {train.num_episodes} training episodes ({train.num_steps} frames) and "
+              f"{val.num_episodes} validation episodes in {info['seconds']} s ({len(tasks)} tasks, look "
+              f"{sorted({int(t.appearance) for t in tasks})})", flush=True)
+        write_json(path, results)
+        datasets[key] = (train, val)
+        return datasets[key]
 
     for i, (vname, overrides) in enumerate(variants):
         left = a.total_s - (time.monotonic() - t_start) - 10
@@ -158,9 +181,10 @@ def main(argv=None):
             with c.collect.unlocked():
                 c.collect.tasks = a.tasks
         apply_overrides(c, overrides)
-        t0 = time.monotonic()
         row = {"overrides": overrides}
         try:
+            train, val = collected(c)
+            t0 = time.monotonic()
             out = pipeline.train_from_config(c, memory={name: train, "__val__": val}, progress=False,
                                              log=lambda m: print(f"[{vname}] {m}", flush=True))
             hist = out["train"]["history"]
@@ -171,23 +195,44 @@ def main(argv=None):
             row["val"] = vals
             results["variants"][vname] = row  # written now too: a call cut short keeps the training rows
             write_json(path, results)
-            t1 = time.monotonic()
             from evla_jax.evaluation import evaluate, load_policy
 
             policy = load_policy(c.workdir)
-            r = evaluate(policy, c.eval.suite, c.eval.ensembler, a.eval_episodes, a.eval_num_envs,
-                         pipeline.val_seed(c), None, videos=0, progress=False,
-                         tasks=[t.name for t in tasks], backend=a.backend)
-            row["closed_loop"] = {"success": r["success_rate"], "ci95": r["ci95"],
-                                  "episodes": sum(x["episodes"] for x in r["per_cell"].values()),
-                                  "seconds": round(time.monotonic() - t1, 1)}
-            row["per_task"] = per_task_counts(r["records"])
-            write_json(path, results)  # a call cut short in the final evaluation keeps the check
+            if a.save_run == vname:
+                import tarfile
+
+                ck = os.path.join(c.workdir, "checkpoints")
+                last = max((d for d in os.listdir(ck) if d.isdigit()), key=int)
+                with tarfile.open(os.path.join(a.out, f"run_{vname}.tar.gz"), "w:gz") as tf:
+                    tf.add(os.path.join(ck, last), arcname=f"{vname}/checkpoints/{last}")
+                    for f in os.listdir(c.workdir):
+                        if f.endswith((".json", ".jsonl", ".png")):
+                            tf.add(os.path.join(c.workdir, f), arcname=f"{vname}/{f}")
+            for suite in a.eval_suites.split(","):
+                t1 = time.monotonic()
+                try:
+                    r = evaluate(policy, suite, c.eval.ensembler, a.eval_episodes, a.eval_num_envs,
+                                 pipeline.val_seed(c), None, videos=0, progress=False,
+                                 tasks=None if suite == "ood_tasks" else eval_tasks, backend=a.backend,
+                                 blind=a.blind and suite == "real")
+                except Exception as e:  # noqa: BLE001 (one suite's failure keeps the others)
+                    row.setdefault("suites", {})[suite] = {"error": f"{type(e).__name__}: {e}"[:300]}
+                    continue
+                seeing = [x for x in r["records"] if not x.get("blind")]
+                cl = {"success": r["success_rate"], "ci95": r["ci95"], "episodes": len(seeing),
+                      "seconds": round(time.monotonic() - t1, 1), "per_task": per_task_counts(seeing)}
+                if "blind" in r:
+                    cl["blind"] = {"success": r["blind"]["success_rate"], "ci95": r["blind"]["ci95"],
+                                   "per_task": per_task_counts([x for x in r["records"] if x.get("blind")])}
+                row.setdefault("suites", {})[suite] = cl
+                if suite == a.eval_suites.split(",")[0]:
+                    row["closed_loop"], row["per_task"] = cl, cl["per_task"]
+                write_json(path, results)  # a call cut short keeps the suites done
             if a.final_eval_episodes > 0:
                 t2 = time.monotonic()
                 r = evaluate(policy, c.eval.suite, c.eval.ensembler, a.final_eval_episodes, a.eval_num_envs,
                              pipeline.eval_seed(c), os.path.join(c.workdir, "eval"), videos=1, progress=False,
-                             tasks=[t.name for t in tasks], backend=a.backend)
+                             tasks=eval_tasks, backend=a.backend)
                 row["final_eval"] = {"seed": pipeline.eval_seed(c), "success": r["success_rate"], "ci95": r["ci95"],
                                      "episodes": sum(x["episodes"] for x in r["per_cell"].values()),
                                      "per_task": per_task_counts(r["records"]), "seconds": round(time.monotonic() - t2, 1)}
@@ -204,8 +249,9 @@ def main(argv=None):
         write_json(path, results)
 
     print("\n========== learning_sweep ==========")
-    print(f"device {results['device']}  collect {results['collect']['seconds']} s  "
-          f"{results['collect']['train_episodes']} train eps  total {time.monotonic() - t_start:.0f} s")
+    print(f"device {results['device']}  collect " + ", ".join(
+        f"{x['seconds']} s ({x['train_episodes']} eps)" for x in results.get("collect", []))
+        + f"  total {time.monotonic() - t_start:.0f} s")
     print(f"{'variant':14s} {'train_s':>7s} {'loss':>6s} {'val_l1':>7s} {'const':>6s} {'ratio':>6s} "
           f"{'corr':>5s} {'success':>8s} {'ci95':>13s}")
     for vname, row in results["variants"].items():
@@ -218,6 +264,15 @@ def main(argv=None):
               f"{v.get('val_l1_ratio', float('nan')):6.3f} {v.get('val_corr', float('nan')):5.2f} "
               f"{100 * cl.get('success', float('nan')):7.1f}% [{100 * ci[0]:4.1f},{100 * ci[1]:5.1f}]"
               + (f"  {row['error'][:60]}" if "error" in row else "") + (f"  {row['skipped']}" if "skipped" in row else ""))
+        for sname, cl in (row.get("suites") or {}).items():
+            if "error" in cl:
+                print(f"{'':14s} {sname:10s} {cl['error'][:90]}")
+                continue
+            lo, hi = cl["ci95"]
+            b = cl.get("blind")
+            print(f"{'':14s} {sname:10s} {100 * cl['success']:5.1f}% [{100 * lo:4.1f},{100 * hi:5.1f}] of "
+                  f"{cl['episodes']}" + (f"; blind {100 * b['success']:.1f}% [{100 * b['ci95'][0]:.1f},"
+                                         f"{100 * b['ci95'][1]:.1f}]" if b else ""))
         fe = row.get("final_eval")
         if fe:
             print(f"{'':14s} final evaluation (seed {fe['seed']}): {100 * fe['success']:.1f}% "

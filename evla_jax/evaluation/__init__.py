@@ -17,7 +17,7 @@ from __future__ import annotations
 def evaluate(policy, suite: str = "in_distribution", ensembler="adahorizon", episodes_per_task: int = 10,
              num_envs: int = 32, seed: int = 7, out_dir: str | None = None, *, backend: str = "auto",
              thresholds=None, max_steps: int | None = None, videos: int = 2, progress: bool = True,
-             tasks=None) -> dict:
+             tasks=None, blind: bool = False) -> dict:
     """Evaluate `policy` on one suite with one or more ensemblers.
 
     policy: policy.Policy (load_policy(dir), ExpertPolicy(), ZeroPolicy()); suite: a sim suite
@@ -26,19 +26,41 @@ def evaluate(policy, suite: str = "in_distribution", ensembler="adahorizon", epi
     in the same batches; out_dir: the run folder for the reports (None: no files); backend:
     "cpu" | "mjx" | "auto" (rollout.py). Returns {"summary": markdown, "success_rate", "ci95",
     "per_cell", "records", "run_dir"}; "per_cell" maps "suite/ensembler" to
-    {"success", "episodes", "rate", "ci95"}."""
+    {"success", "episodes", "rate", "ci95"}.
+
+    blind=True also runs the blind control (policy.BlindPolicy: each image replaced by the one
+    another layout of the same task shows) on the same episodes; its cells are labelled
+    "<cell> (blind)" in the records and the report, and the result gains "blind":
+    {"success_rate", "ci95", "per_cell"} ("success_rate" stays the seeing policy's)."""
     from evla_jax.evaluation import report, sweep
+    from evla_jax.evaluation.policy import BlindPolicy
 
     ens = ensembler if isinstance(ensembler, (list, tuple)) else [ensembler]
     cells = sweep.make_cells(ens, thresholds)
-    result = sweep.run_sweep(policy, [suite], cells, episodes_per_task=episodes_per_task, num_envs=num_envs,
-                             seeds=[seed], backend=backend, max_steps=max_steps, videos=videos,
-                             progress=progress, tasks=tasks)
+    run = lambda p, v: sweep.run_sweep(p, [suite], cells, episodes_per_task=episodes_per_task,  # noqa: E731
+                                       num_envs=num_envs, seeds=[seed], backend=backend, max_steps=max_steps,
+                                       videos=v, progress=progress, tasks=tasks)
+    result = run(policy, videos)
+    seeing = list(result.records)
+    if blind:
+        b = run(BlindPolicy(policy), 0)
+        for r in b.records:
+            r["cell"], r["blind"] = f"{r['cell']} (blind)", True
+        result.records.extend(b.records)
     run_dir = report.write_report(out_dir, result) if out_dir else None
-    table = report.summarize(result.records)
-    k, n = sum(r["success"] for r in table.values()), sum(r["episodes"] for r in table.values())
-    return {"summary": report.markdown(result.records), "success_rate": k / max(n, 1),
-            "ci95": report.wilson(k, n), "per_cell": table, "records": result.records, "run_dir": run_dir}
+
+    def rates(records):
+        table = report.summarize(records)
+        k, n = sum(r["success"] for r in table.values()), sum(r["episodes"] for r in table.values())
+        return table, k / max(n, 1), report.wilson(k, n)
+
+    table, rate, ci = rates(seeing)
+    out = {"summary": report.markdown(result.records), "success_rate": rate, "ci95": ci, "per_cell": table,
+           "records": result.records, "run_dir": run_dir}
+    if blind:
+        btable, brate, bci = rates([r for r in result.records if r.get("blind")])
+        out["blind"] = {"success_rate": brate, "ci95": bci, "per_cell": btable}
+    return out
 
 
 def load_policy(*args, **kw):

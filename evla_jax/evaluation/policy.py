@@ -78,6 +78,49 @@ class _HostCall:
         return self._jitted(self.batch_params(None, None, "cpu"), obs, ctx)
 
 
+# ----------------------------------------------------------------------------- the blind control
+
+def blind_permutation(task_id) -> jax.Array:
+    """Row i -> the next row j (cyclically after i) of the batch with the same task id; i itself
+    when no other row has it. Rows are episodes of different layouts, so row j's camera shows
+    another layout of the same task (jittable; `task_id` "N" int)."""
+    task_id = jnp.asarray(task_id)
+    n = task_id.shape[0]
+    i = jnp.arange(n)
+    off = (i[None, :] - i[:, None]) % n  # off[i, j] = (j - i) mod n: how far after i row j comes
+    off = jnp.where((task_id[:, None] == task_id[None, :]) & (off > 0), off, n)
+    return jnp.where(off.min(axis=1) < n, jnp.argmin(off, axis=1), i)
+
+
+@dataclasses.dataclass(eq=False)
+class BlindPolicy(_HostCall):
+    """`inner` with every camera image (and wrist image) replaced by the one another episode of the
+    same task sees at the same step (blind_permutation): the proprio, the instruction and the
+    episode stay its own. Run beside the seeing policy on the same episodes, the gap between the
+    two success rates is how much the policy's success depends on its camera (evaluate(...,
+    blind=True)). A policy that ignores its images succeeds equally in both."""
+
+    inner: Any
+
+    def __post_init__(self):
+        for k in ("chunk_len", "action_dim", "needs_images", "needs_wrist", "image_size", "action_mode"):
+            setattr(self, k, getattr(self.inner, k))
+        self.name = f"{self.inner.name}+blind"
+        self.cache_key = ("blind", self.inner.cache_key)
+
+    def bind(self, instructions):
+        self.inner.bind(instructions)
+
+    def batch_params(self, task, keys, backend):
+        return self.inner.batch_params(task, keys, backend)
+
+    def apply(self, params, obs, ctx):
+        perm = blind_permutation(ctx["task_id"])
+        swap = lambda x: None if x is None else jnp.take(x, perm, axis=0)  # noqa: E731
+        obs = dict(obs, image=swap(obs.get("image")), wrist_image=swap(obs.get("wrist_image")))
+        return self.inner.apply(params, obs, ctx)
+
+
 # ----------------------------------------------------------------------------- test policies
 
 class ZeroPolicy(_HostCall):

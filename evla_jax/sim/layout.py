@@ -127,6 +127,73 @@ def _random_appearance(key) -> Appearance:
     )
 
 
+# The training randomization (tasks.APPEARANCE_TRAIN, _TRAIN_HALF): ranges disjoint from
+# _random_appearance's (the ood_env suite), so that suite stays unseen. Each parameter is drawn from
+# the band just outside ood_env's range (the ranges below; tests/sim/test_appearance.py checks them
+# against TRAIN_RANGES / OOD_RANGES), except a surface colour, which has at least one channel
+# outside ood_env's [0.15, 0.95] (ood_env draws all three inside it). The light's direction and
+# the surfaces' checker period are not randomized in training (kept at the default).
+OOD_RANGES = dict(geom_scale=(0.75, 1.2), surface_channel=(0.15, 0.95), light=(0.35, 0.9),
+                  ambient=(0.2, 0.55), texture=(0.0, 0.35), cam_offset=(-0.03, 0.03), cam_rot=(-0.04, 0.04))
+TRAIN_RANGES = dict(geom_scale=((0.55, 0.75), (1.2, 1.45)), surface_channel=((0.0, 0.15), (0.95, 1.0)),
+                    light=((0.2, 0.35), (0.9, 1.05)), ambient=((0.1, 0.2), (0.55, 0.7)),
+                    texture=((0.35, 0.5),), cam_offset=((-0.05, -0.03), (0.03, 0.05)),
+                    cam_rot=((-0.07, -0.04), (0.04, 0.07)))
+
+
+def _two_bands(key, bands, shape=()):
+    """A draw uniform over the union of two equally wide bands ((lo, hi), (lo2, hi2))."""
+    (a, b), (c, d) = bands
+    ku, kb = jax.random.split(key)
+    u = jax.random.uniform(ku, shape)
+    return jnp.where(jax.random.bernoulli(kb, 0.5, shape), a + u * (b - a), c + u * (d - c))
+
+
+def _outside_box(key, bands, n, extent):
+    """A point [n] of the cube [-extent, extent]^n with one coordinate (a random one) moved into
+    `bands` (beyond the cube): outside ood_env's cube whatever the other coordinates are."""
+    k1, k2, k3 = jax.random.split(key, 3)
+    inside = jax.random.uniform(k1, (n,), minval=-extent, maxval=extent)
+    axis = jax.random.randint(k2, (), 0, n)
+    return jnp.where(jnp.arange(n) == axis, _two_bands(k3, bands, (n,)), inside)
+
+
+def _train_appearance(key) -> Appearance:
+    """One look from the training randomization (TRAIN_RANGES; disjoint from ood_env's)."""
+    base = default_appearance()
+    info = sim_model.scene_info()
+    ks = jax.random.split(key, 8)
+    tr = TRAIN_RANGES
+    rgb = base.geom_rgb * _two_bands(ks[0], tr["geom_scale"], (info.ngeom, 1))
+    surf = jnp.asarray([info.geom_ids[g] for g in ("board", "table", "floor", "cabinet")])
+    ch = jax.random.uniform(ks[1], (4, 3))
+    axis = jax.random.randint(jax.random.fold_in(ks[1], 1), (4, 1), 0, 3)
+    far = _two_bands(jax.random.fold_in(ks[1], 2), tr["surface_channel"], (4, 3))
+    rgb = rgb.at[surf].set(jnp.where(jnp.arange(3)[None] == axis, far, ch))
+    textured = jax.random.bernoulli(ks[5], 0.5)
+    lo, hi = tr["texture"][0]
+    return Appearance(
+        geom_rgb=jnp.clip(rgb, 0.0, 1.0), light_dir=base.light_dir,
+        light=_two_bands(ks[3], tr["light"]), ambient=_two_bands(ks[4], tr["ambient"]),
+        texture=jnp.where(textured, jax.random.uniform(ks[6], (), minval=lo, maxval=hi), 0.0),
+        texture_period=base.texture_period,
+        cam_pos=base.cam_pos + _outside_box(ks[7], tr["cam_offset"], 3, OOD_RANGES["cam_offset"][1]),
+        cam_mat=kinematics.euler_to_mat(_outside_box(ks[2], tr["cam_rot"], 3, OOD_RANGES["cam_rot"][1]))
+        @ base.cam_mat,
+    )
+
+
+def _look(key, mode) -> Appearance:
+    """The episode's look for appearance `mode` (tasks.APPEARANCE_MODES): the default, ood_env's
+    randomization (drawn from `key` itself, as before the training modes existed), or the training
+    randomization (always, or for half the episodes)."""
+    train = jnp.where(mode == sim_tasks.APPEARANCE_TRAIN, True,
+                      (mode == sim_tasks.APPEARANCE_TRAIN_HALF) & jax.random.bernoulli(jax.random.fold_in(key, 3)))
+    pick = lambda o, t, d: jnp.where(mode == sim_tasks.APPEARANCE_OOD, o, jnp.where(train, t, d))  # noqa: E731
+    return jax.tree.map(pick, _random_appearance(key), _train_appearance(jax.random.fold_in(key, 2)),
+                        default_appearance())
+
+
 def _clutter(key, qpos, drawer, keep_out):
     """Place all distractors on free grid spots: away from `keep_out` points [K,2] and the base."""
     grid = jnp.asarray(GRID)
@@ -182,7 +249,7 @@ def sample_layout(key, task) -> Layout:
     amp = jnp.where(dyn, jnp.array([0.04, 0.32, 0.03]), 0.0)
     freq = jnp.where(dyn, jax.random.uniform(km[2], minval=0.12, maxval=0.3), 0.0)
     phase = jnp.where(dyn, jax.random.uniform(km[3], minval=0.0, maxval=2 * np.pi), 0.0)
-    look = jax.tree.map(lambda r, d: jnp.where(sp.appearance, r, d), _random_appearance(ks[9]), default_appearance())
+    look = _look(ks[9], sp.appearance)
     return Layout(qpos0=qpos, start_xy=start, target_xy=target, mover_center=center, mover_amp=amp,
                   mover_freq=jnp.float32(freq), mover_phase=jnp.float32(phase), appearance=look)
 

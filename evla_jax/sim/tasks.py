@@ -39,6 +39,11 @@ DRAWER_CLOSED_Q = 0.01
 KINDS = ("pick_place", "stack", "drawer_open", "drawer_close")
 PICK_PLACE, STACK, DRAWER_OPEN, DRAWER_CLOSE = range(4)
 DISTRACTOR_MODES = ("none", "static", "dynamic")
+# how an episode looks (layout.py): the MJCF's look; ood_env's randomisation; the training
+# randomisation over ranges disjoint from ood_env's (layout.TRAIN_RANGES), for every episode or for
+# half of them (the other half the default look). Only collection uses the training modes
+APPEARANCE_MODES = ("default", "ood", "train", "train_half")
+APPEARANCE_DEFAULT, APPEARANCE_OOD, APPEARANCE_TRAIN, APPEARANCE_TRAIN_HALF = range(4)
 OBJECT_TEXT = {"block": "block", "ball": "ball", "rock": "rock", "block2": "blue block",
                "d_cube": "green cube", "d_ball": "purple ball"}
 
@@ -56,7 +61,7 @@ class Task:
     direction: str = ""  # pick_place: away / left / right
     base: str = ""  # stack: the body to stack on
     distractors: str = "none"  # "none" | "static" | "dynamic"
-    appearance: bool = False  # OOD environment randomisation
+    appearance: int = 0  # APPEARANCE_MODES: 0 the default look, 1 ood_env's randomisation (True), 2 / 3 training's
 
     def __post_init__(self):
         if self.kind not in ("pick_place", "stack", "drawer_open", "drawer_close"):
@@ -67,6 +72,8 @@ class Task:
             raise ValueError(f"object {self.obj!r}: use one of {sim_model.FREE_BODIES}")
         if self.distractors not in ("none", "static", "dynamic"):
             raise ValueError(f"distractors {self.distractors!r}: use none, static or dynamic")
+        if int(self.appearance) not in range(len(APPEARANCE_MODES)):
+            raise ValueError(f"appearance {self.appearance!r}: use 0..{len(APPEARANCE_MODES) - 1} ({APPEARANCE_MODES})")
 
 
 def _pick_place(obj: str, direction: str, suite: str = "real", **kw) -> Task:
@@ -103,7 +110,7 @@ def _build() -> Dict[str, Tuple[Task, ...]]:
     return {
         "real": _real_tasks(),
         "ood_tasks": ood,
-        "ood_env": _real_tasks("ood_env", appearance=True),
+        "ood_env": _real_tasks("ood_env", appearance=APPEARANCE_OOD),
         "static_distractors": _real_tasks("static_distractors", distractors="static"),
         "dynamic_distractor": _real_tasks("dynamic_distractor", distractors="dynamic"),
     }
@@ -135,7 +142,7 @@ def get_task(name: str) -> Task:
 class TaskSpec:
     """A task as arrays (leading batch axes allowed): kind (index into KINDS), obj / base (indices
     into model.FREE_BODIES; 0 where unused), direction [2] (pick_place; zeros otherwise),
-    distractors (index into DISTRACTOR_MODES), appearance (bool), max_steps (int32)."""
+    distractors (index into DISTRACTOR_MODES), appearance (index into APPEARANCE_MODES), max_steps (int32)."""
 
     kind: jax.Array
     obj: jax.Array
@@ -152,7 +159,7 @@ def _spec_np(task: Task) -> dict:
                 base=np.int32(bodies.index(task.base) if task.base else 0),
                 direction=np.asarray(DIRECTIONS.get(task.direction, (0.0, 0.0)), np.float32),
                 distractors=np.int32(DISTRACTOR_MODES.index(task.distractors)),
-                appearance=np.bool_(task.appearance), max_steps=np.int32(task.max_steps))
+                appearance=np.int32(int(task.appearance)), max_steps=np.int32(task.max_steps))
 
 
 def spec(task: Union[Task, TaskSpec]) -> TaskSpec:

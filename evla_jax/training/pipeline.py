@@ -186,10 +186,11 @@ def collect_record(config) -> dict:
     from evla_jax.sim import expert
 
     c = config.collect
+    look = str(c.get("appearance", "default"))
     return dict(suite=str(c.suite), tasks=str(c.get("tasks") or ""), episodes=int(c.episodes),
                 val_episodes=int(c.get("val_episodes", 0)), image_size=int(c.image_size),
                 wrist=bool(c.get("wrist", False)), seed=int(config.seed), expert=expert.VERSION,
-                **_collect_options(c))
+                **_collect_options(c), **({"appearance": look} if look != "default" else {}))
 
 
 def _check_collect_record(path: str, wanted: dict) -> None:
@@ -216,6 +217,11 @@ def _collect_options(c) -> dict:
 
 
 def _collect_tasks(config):
+    """The tasks the expert collects: config.collect's suite (or its named tasks), with the look
+    config.collect.appearance asks for ("default"; "train": every episode under the training
+    randomization, disjoint from ood_env's ranges; "train_half": half of them; sim/layout.py)."""
+    import dataclasses
+
     from evla_jax.sim import tasks as sim_tasks
 
     c = config.collect
@@ -224,6 +230,13 @@ def _collect_tasks(config):
     if only:
         only = only.split(",") if isinstance(only, str) else list(only)
         tasks = tuple(sim_tasks.get_task(f"{c.suite}/{n}") for n in only)
+    look = str(c.get("appearance", "default"))
+    if look not in ("default", "train", "train_half"):
+        raise ValueError(f"config.collect.appearance={look!r}: use default, train or train_half "
+                         "(ood_env's randomization is the held-out suite and is never trained on)")
+    if look != "default":
+        mode = sim_tasks.APPEARANCE_MODES.index(look)
+        tasks = tuple(dataclasses.replace(t, appearance=mode) for t in tasks)
     return tasks
 
 
