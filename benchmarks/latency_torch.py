@@ -66,7 +66,8 @@ def bench_torch(a, batches, log):
                          peak_gib=(torch.cuda.max_memory_allocated() if dev == "cuda" else 0) / 2**30))
         log(rows[-1])
     if a.parity_in:
-        rows += parity_vs_torch([p for p in a.parity_in.split(",") if p], model, dev, log)
+        rows += parity_vs_torch([p for p in a.parity_in.split(",") if p], model, dev, log,
+                                ref_out=getattr(a, "ref_out", None))
     return rows
 
 
@@ -89,8 +90,21 @@ def _load_parity(paths):
     return ours, obs, vocab
 
 
-def parity_vs_torch(paths, model, dev, log):
-    """KL (256 bins) / relative error / id agreement of each JAX variant vs torch bf16 and fp32."""
+def save_refs(path, refs: dict, obs: dict, vocab: int, fingerprint=None):
+    """The reference outputs {name: {bin_logits, cont_actions, disc_ids}} and their observation, for
+    later JAX processes (benchmarks/quant_gpu_layouts.py --ref) that compare without PyTorch."""
+    flat = {f"{r}/{k}": v for r, d in refs.items() for k, v in d.items()}
+    extra = {} if fingerprint is None else {"fingerprint": fingerprint}
+    tmp = path + ".tmp.npz"
+    np.savez(tmp, vocab_size=vocab, **flat, **{f"obs/{k}": v for k, v in obs.items()}, **extra)
+    import os
+
+    os.replace(tmp, path)
+
+
+def parity_vs_torch(paths, model, dev, log, ref_out=None):
+    """KL (256 bins) / relative error / id agreement of each JAX variant vs torch bf16 and fp32;
+    ref_out: also save the references' outputs there (save_refs)."""
     import torch
 
     from benchmarks.common import kl, rel
@@ -121,6 +135,10 @@ def parity_vs_torch(paths, model, dev, log):
             refs["torch_fp32"] = ref_outputs()
         except Exception as e:  # out of memory on a small card: bf16 reference only
             log(f"no float32 reference: {type(e).__name__}: {e}"[:300])
+    if ref_out:
+        fp = np.load(paths[0]).get("fingerprint") if "fingerprint" in np.load(paths[0]).files else None
+        save_refs(ref_out, refs, o, vocab, fp)
+        log(f"reference outputs {sorted(refs)} -> {ref_out}")
     rows = []
     for rname, ref in refs.items():
         for v in sorted(ours):

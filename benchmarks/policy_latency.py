@@ -16,6 +16,7 @@ Variants (models/inference.py builds each from the same trained-layout weights):
   fused[-cudnn|-xla]  unrolled + q|k|v and gate|up fused into one GEMM each (serving layout "fused")
   fp8[-cudnn]     fused + fp8 (e4m3) weights and per-token activations in every decoder GEMM
   int8[-cudnn]    fused + int8 weight-only decoder GEMMs (per-channel scales)
+  int8g[-cudnn]   fused + int8 weight-only decoder GEMMs (scales per group of 32 inputs)
   int4[-cudnn]    fused + int4 weight-only decoder GEMMs (scales per group of 128 inputs)
   <any>-nocb      the same compiled without XLA's command buffers (a per-compile option; the
                   compiled HLO's `command_buffer` count in each row shows whether it took)
@@ -61,12 +62,14 @@ VARIANTS = {
     "scan-cudnn": dict(layout="as_trained", prepare=None, attention="cudnn"),
     "unrolled-cudnn": dict(layout=None, prepare=dict(unroll=True, fuse=False), attention="cudnn"),
 }
-for _layout, _q in (("fused", None), ("fp8", "fp8"), ("int8", "int8"), ("int4", "int4")):
+for _layout, _q in (("fused", None), ("fp8", "fp8"), ("int8", "int8"), ("int8g", "int8g"), ("int4", "int4")):
     for _attn, _suffix in (("keep", ""), ("cudnn", "-cudnn"), ("xla", "-xla")):
         if _attn == "xla" and _q:
             continue
-        VARIANTS[_layout + _suffix] = dict(layout=_layout, prepare=dict(_FUSED, quant_mode=_q) if _q else _FUSED,
-                                           attention=_attn)
+        _prep = dict(_FUSED, quant_mode=_q) if _q else _FUSED
+        if _q == "int8g":  # the serving layout's group (models/inference.py SERVING_LAYOUTS)
+            _prep = dict(_prep, quant_group=32)
+        VARIANTS[_layout + _suffix] = dict(layout=_layout, prepare=_prep, attention=_attn)
 # "<variant>-nocb": the same compiled without XLA's command buffers (CUDA graphs). With them, each
 # call re-records / updates one graph of ~1,200 kernels on the host before the GPU starts (the
 # first profile showed ~3 ms of host time per call, serial with the GPU); without them the host
@@ -77,6 +80,16 @@ VARIANTS.update({f"{k}-nocb": dict(v, options=NO_COMMAND_BUFFERS) for k, v in li
 HLO_MARKERS = {"cublas_gemm": "__cublas$gemm", "cublaslt": "__cublas$lt$matmul", "cublaslt_fp8": "$lt$matmul$f8",
                "cudnn_fmha": "__cudnn$fmha", "triton_gemm": "__triton_gemm", "command_buffer": "command_buffer",
                "s4_operands": "s4["}
+
+
+def fingerprint(state) -> np.ndarray:
+    """Exact sample of a weight draw (16 float32 values of every 40th leaf): two processes that drew
+    the same random weights give equal arrays (benchmarks/quant_gpu_layouts.py checks it)."""
+    import jax
+    import jax.numpy as jnp
+
+    leaves = jax.tree_util.tree_leaves(state)
+    return np.concatenate([np.asarray(jnp.ravel(x)[:16].astype(jnp.float32)) for x in leaves[::40]])
 
 
 def device_name() -> str:
@@ -222,7 +235,7 @@ def bench_jax(a, batches, more_batches, variants, log, flush):
         flat = {f"{v}/{k}": x for v, d in parity.items() for k, x in d.items()}
         obs = {f"obs/{k}": np.asarray(getattr(parity_obs, k)) for k in ("image", "tokens", "token_mask", "action_start")}
         tmp = a.parity_out + ".tmp.npz"
-        np.savez(tmp, vocab_size=base_cfg.vocab_size, **flat, **obs)
+        np.savez(tmp, vocab_size=base_cfg.vocab_size, fingerprint=fingerprint(base_state), **flat, **obs)
         os.replace(tmp, a.parity_out)
 
     def build(name):
@@ -363,6 +376,8 @@ def main(argv=None):
     p.add_argument("--parity-out", default=None, help="save each variant's outputs on one observation (.npz)")
     p.add_argument("--torch-from", default=None, help="time ONLY the PyTorch reference loaded from this folder")
     p.add_argument("--parity-in", default=None, help="with --torch-from: compare the saved JAX outputs (a,b.npz)")
+    p.add_argument("--ref-out", default=None, help="with --parity-in: save torch's outputs (.npz) for "
+                   "benchmarks/quant_gpu_layouts.py --ref")
     p.add_argument("--profile", default=None, help="folder: trace --profile-variants at the first batch")
     p.add_argument("--profile-variants", default="", help="comma list (default: the first variant)")
     p.add_argument("--profile-iters", type=int, default=5)

@@ -2,7 +2,7 @@
 
     python benchmarks/serving_table.py --latency=$OUT/latency_jax.json --parity=$OUT/latency_torch.json \
         [--direct=$OUT/direct_fused.json,$OUT/direct_int8.json] --out=$OUT/serving_layouts.json \
-        [--merge-into=benchmarks/results/serving_layouts.json] [--against=torch_bf16]
+        [--merge-into=evla_jax/serving_layouts.json] [--against=torch_bf16] [--install]
 
 Joins, per JAX variant at batch 1: our latency row (policy_latency.py) and its parity row against
 the PyTorch reference (`--against`, torch bf16 on the GPU) into one row {layout, variant, median_ms,
@@ -10,7 +10,12 @@ command_buffers, weights_gib, kl_bins_max, ids_equal, cont_rel, meets_bar, ...}.
 runs (each layout drawn directly under a memory cap) give each layout's own serving peak
 ("memory"). Prints the table as markdown (for RESULTS.md) and writes {size: table} to --out,
 keeping the other sizes of --merge-into. A variant without a parity row has no accuracy and can
-never be chosen. Nothing here measures anything: it only joins the records it is given.
+never be chosen. A latency row may carry its own parity (`parity` = {against: metrics}, written by
+benchmarks/quant_gpu_layouts.py): it is used when no --parity record has that variant.
+What export / eval serve is the packaged table (evla_jax/serving.py PACKAGED_TABLE): this script
+writes it only with --install (the table is then --merge-into'd with the packaged one, so other
+sizes are kept); --out alone never changes what is served. Nothing here measures anything: it only
+joins the records it is given.
 """
 
 from __future__ import annotations
@@ -42,7 +47,7 @@ def build_table(latency: list[dict], parity: list[dict], direct: list[dict], aga
     for r in (row for rec_ in latency for row in rec_["rows"]):
         if "error" in r or r.get("batch") != 1 or r.get("layout") not in serving.EXPORTABLE:
             continue
-        a = acc.get(r["variant"], {})
+        a = acc.get(r["variant"]) or (r.get("parity") or {}).get(against, {})
         row = dict(layout=r["layout"], variant=r["variant"], impl=r["impl"], batch=1, median_ms=r["median_ms"],
                    p90_ms=r["p90_ms"], dispatch_ms=r.get("dispatch_ms"), command_buffers=r.get("command_buffers", True),
                    hlo_command_buffers=(r.get("hlo") or {}).get("command_buffer"),
@@ -82,18 +87,26 @@ def main(argv=None):
     p.add_argument("--parity", default="", help="policy_latency.py --torch-from JSON(s) with the parity rows")
     p.add_argument("--direct", default="", help="JSON(s) of --direct runs (serving peak per layout)")
     p.add_argument("--against", default="torch_bf16", help="which reference the bar is checked against")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", default=None, help="where the table is written (required unless --install)")
     p.add_argument("--merge-into", default=None, help="an existing table whose other sizes are kept")
+    p.add_argument("--install", action="store_true",
+                   help=f"ALSO replace the packaged table {serving.PACKAGED_TABLE} (what export/eval serve)")
     a = p.parse_args(argv)
+    if not a.out and not a.install:
+        p.error("give --out (a table file) and/or --install (the packaged table)")
     table = build_table(_load(a.latency), _load(a.parity), _load(a.direct), a.against)
-    merged = serving.read_table(a.merge_into) if a.merge_into else {}
-    merged[table["size"]] = table
-    tmp = a.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(merged, f, indent=1)
-    os.replace(tmp, a.out)
+    targets = ([(a.out, a.merge_into)] if a.out else []) + \
+        ([(serving.PACKAGED_TABLE, serving.PACKAGED_TABLE)] if a.install else [])
+    for out, merge_into in targets:
+        merged = serving.read_table(merge_into) if merge_into else {}
+        merged[table["size"]] = table
+        tmp = out + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(merged, f, indent=1)
+        os.replace(tmp, out)
+        print(f"wrote {out}")
     print(markdown(table))
-    choice, why = serving.choose_serving_layout(table["size"], a.out)
+    choice, why = serving.choose_serving_layout(table["size"], targets[0][0])
     print(f"\nexport --serving-layout=auto picks {choice!r} for size {table['size']!r}: {why.get('reason')}"
           + (f" ({why.get('variant')}, {why.get('median_ms'):.2f} ms)" if why.get("variant") else ""))
     return table

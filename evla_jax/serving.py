@@ -3,9 +3,12 @@
     layout, why = choose_serving_layout("7b")      # "auto": export.py's and the evaluator's default
 
 The rule (SERVING_RULE below, recorded in every export's manifest):
-  1. read the measured table: $EVLA_SERVING_TABLE, else benchmarks/results/serving_layouts.json of
-     the repository checkout this package runs from (benchmarks/serving_table.py writes it from one
-     GPU call: our latency of each layout and its parity against PyTorch bf16 on the same weights);
+  1. read the measured table: an explicit path (export --serving-table, the evaluator's
+     serving_table), else $EVLA_SERVING_TABLE, else the table shipped with this package
+     (evla_jax/serving_layouts.json, package data: PACKAGED_TABLE). A benchmark never changes what
+     is served: benchmarks/serving_table.py writes its --out, and only `--install` (a deliberate,
+     reviewed step) replaces the packaged table. The table holds one GPU call's join of our latency
+     of each layout and its parity against PyTorch bf16 on the same weights;
   2. take its rows for this model size (ModelConfig.name), at batch 1;
   3. keep those that meet the accuracy bar against PyTorch bf16 (ACCURACY_BAR: KL over the 256 bins
      <= 1e-3 nats at its max over slots, every discrete id equal, continuous relative error <= 3e-2),
@@ -25,7 +28,8 @@ import json
 import os
 
 DEFAULT_LAYOUT = "fused"
-EXPORTABLE = ("fused", "int8", "int4", "fp8", "as_trained")
+EXPORTABLE = ("fused", "int8", "int8g", "int4", "fp8", "as_trained")
+PACKAGED_TABLE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "serving_layouts.json")
 ACCURACY_BAR = {"kl_bins_max": 1e-3, "ids_equal": 1.0, "cont_rel": 3e-2}
 TABLE_ENV = "EVLA_SERVING_TABLE"
 NO_COMMAND_BUFFERS_FLAG = "--xla_gpu_enable_command_buffer="
@@ -35,11 +39,8 @@ SERVING_RULE = ("fastest layout (median ms, batch 1) of the measured table's row
 
 
 def default_table_path() -> str:
-    env = os.environ.get(TABLE_ENV)
-    if env:
-        return env
-    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    return os.path.join(repo, "benchmarks", "results", "serving_layouts.json")
+    """$EVLA_SERVING_TABLE, else the packaged table (never a benchmark's output folder)."""
+    return os.environ.get(TABLE_ENV) or PACKAGED_TABLE
 
 
 def meets_bar(row: dict, bar: dict = ACCURACY_BAR) -> bool:

@@ -58,3 +58,45 @@ def test_resolve_checks_names_and_reads_the_env_table(tmp_path, monkeypatch):
     (tmp_path / "serving_layouts.json").write_text("[1, 2]")
     with pytest.raises(ValueError, match="not an object"):
         serving.resolve("auto", "7b")
+
+
+# ---------------------------------------------------------------- the packaged table (issue 43)
+def test_the_default_table_is_package_data_not_a_benchmark_output(monkeypatch):
+    import os
+
+    monkeypatch.delenv(serving.TABLE_ENV, raising=False)
+    path = serving.default_table_path()
+    assert path == serving.PACKAGED_TABLE and os.path.isfile(path)
+    assert os.path.dirname(path) == os.path.dirname(os.path.abspath(serving.__file__))
+    assert "benchmarks" not in os.path.relpath(path, os.path.dirname(serving.__file__))
+    table = serving.read_table()
+    rows = table["7b"]["rows"]
+    for r in rows:  # a stored verdict equals the rule's own, and every row names its card and command
+        assert r["meets_bar"] == serving.meets_bar(r), r
+    assert table["7b"]["device"].startswith("NVIDIA") and table["7b"]["commands"]
+    layout, why = serving.choose_serving_layout("7b")
+    fastest_ok = min((r for r in rows if serving.meets_bar(r) and r["layout"] in serving.EXPORTABLE),
+                     key=lambda r: r["median_ms"])
+    assert layout == fastest_ok["layout"] and why["median_ms"] == fastest_ok["median_ms"]
+    assert serving.choose_serving_layout("debug")[0] == "fused"  # no rows for debug
+
+
+def test_a_benchmark_table_changes_nothing_served_unless_installed(tmp_path, monkeypatch):
+    from benchmarks import serving_table
+
+    monkeypatch.delenv(serving.TABLE_ENV, raising=False)
+    before = open(serving.PACKAGED_TABLE, "rb").read()
+    lat = dict(size="7b", device="NVIDIA H100 80GB HBM3", date="d", command="c",
+               rows=[dict(impl="jax:int8g", variant="int8g", layout="int8g", batch=1, median_ms=1.0, p90_ms=1.1,
+                          parity={"torch_bf16": dict(kl_bins_max=1e-4, ids_equal=1.0, cont_rel=2e-2)})])
+    (tmp_path / "lat.json").write_text(json.dumps(lat))
+    serving_table.main([f"--latency={tmp_path / 'lat.json'}", f"--out={tmp_path / 'table.json'}"])
+    assert open(serving.PACKAGED_TABLE, "rb").read() == before  # --out alone: what is served is unchanged
+    assert serving.choose_serving_layout("7b", str(tmp_path / "table.json"))[0] == "int8g"  # the row's own parity
+    fake = tmp_path / "pkg" / "serving_layouts.json"
+    fake.parent.mkdir()
+    fake.write_text(json.dumps({"small": {"rows": []}}))
+    monkeypatch.setattr(serving, "PACKAGED_TABLE", str(fake))
+    serving_table.main([f"--latency={tmp_path / 'lat.json'}", "--install"])
+    assert sorted(json.loads(fake.read_text())) == ["7b", "small"]  # installed, other sizes kept
+    assert serving.choose_serving_layout("7b")[0] == "int8g"

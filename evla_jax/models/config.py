@@ -138,8 +138,8 @@ class ModelConfig:
     remat: bool = False
     # inference layouts (models/inference.py `prepare_inference` converts a trained state to them)
     fused_projections: bool = False  # Llama q|k|v -> one qkv_proj, gate|up -> one gate_up_proj
-    weight_quant: str | None = None  # None | "fp8" (e4m3 weights and activations) | "int8" | "int4" (weights)
-    quant_group_size: int = 128  # int4: scales per group of this many inputs (models/quant.py; 0: per channel)
+    weight_quant: str | None = None  # None | "fp8" (e4m3 weights and activations) | "int8" | "int8g" | "int4" (weights)
+    quant_group_size: int = 128  # int8g / int4: scales per group of this many inputs (models/quant.py; 0: per channel)
     # options (off for the paper's runs)
     use_proprio: bool = False
     proprio_dim: int = 8
@@ -177,8 +177,8 @@ class ModelConfig:
             bad(f"prompt={self.prompt!r}; use one of {sorted(PROMPTS)}")
         if self.lora_rank < 0:
             bad(f"lora_rank={self.lora_rank} must be >= 0")
-        if self.weight_quant not in (None, "fp8", "int8", "int4"):
-            bad(f"weight_quant={self.weight_quant!r}; use None, 'fp8', 'int8' or 'int4'")
+        if self.weight_quant not in (None, "fp8", "int8", "int8g", "int4"):
+            bad(f"weight_quant={self.weight_quant!r}; use None, 'fp8', 'int8', 'int8g' or 'int4'")
         if self.quant_group_size < 0:
             bad(f"quant_group_size={self.quant_group_size} must be >= 0 (0: one int4 scale per channel)")
         if (self.fused_projections or self.weight_quant) and self.lora_rank:

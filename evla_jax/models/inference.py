@@ -10,15 +10,15 @@ Steps, each optional and each exact except quantization:
     copies before each GEMM);
   * fuse: q|k|v kernels are concatenated into one `qkv_proj`, gate|up into one `gate_up_proj`
     (one wider GEMM instead of three / two: fewer launches, fuller waves at M ~ 384 rows);
-  * quant_mode="fp8" | "int8" | "int4": every decoder-layer kernel becomes a quant.QuantLinear (per
-    output channel scales, int4 per group of `quant_group` inputs; fp8 also quantizes the
-    activations per row). The vision towers, projector, embeddings, LM head and action head stay
+  * quant_mode="fp8" | "int8" | "int8g" | "int4": every decoder-layer kernel becomes a
+    quant.QuantLinear (per output channel scales, int8g / int4 per group of `quant_group` inputs;
+    fp8 also quantizes the activations per row). The vision towers, projector, embeddings, LM head and action head stay
     as trained.
 The result is checked against the abstract state of the new config (paths, shapes, dtypes):
 any mismatch is an error that names the parameter. Arrays stay on the device they are on.
 
 Named serving layouts (what export.py, the evaluator and the benchmarks select by name):
-    SERVING_LAYOUTS = as_trained | fused | int8 | int4 | fp8   (all but as_trained: unrolled + fused)
+    SERVING_LAYOUTS = as_trained | fused | int8 | int8g | int4 | fp8   (all but as_trained: unrolled + fused)
     cfg_i, graphdef_i, state_i = to_serving_layout(cfg, state, "int8")
     layout_weight_bytes(cfg, "int8")   # exact bytes of the layout's weights, from abstract shapes
 This file changes layouts only; what the layers compute is in llama.py / quant.py.
@@ -49,8 +49,8 @@ def inference_config(cfg, *, unroll: bool = True, fuse: bool = True, quant_mode:
     if cfg.weight_quant or cfg.fused_projections:
         raise ValueError(f"config {cfg.name!r} is already an inference layout "
                          f"(fused_projections={cfg.fused_projections}, weight_quant={cfg.weight_quant})")
-    if quant_mode is not None and quant_mode not in quant.MODES:
-        raise ValueError(f"quant_mode={quant_mode!r}; use None or one of {quant.MODES}")
+    if quant_mode is not None and quant_mode not in quant.ALL_MODES:
+        raise ValueError(f"quant_mode={quant_mode!r}; use None or one of {quant.ALL_MODES}")
     return cfg.replace(lora_rank=0, scan_layers=cfg.scan_layers and not unroll, remat=False,
                        fused_projections=fuse, weight_quant=quant_mode, quant_group_size=quant_group,
                        attention_impl=cfg.attention_impl if attention_impl == "keep" else attention_impl)
@@ -61,8 +61,8 @@ def prepare_inference(cfg, state: nnx.State, *, unroll: bool = True, fuse: bool 
                       quant_group: int = quant.INT4_GROUP):
     """(cfg, state) of any trained layout -> (cfg_i, graphdef_i, state_i) for serving.
 
-    attention_impl: "keep" (the config's), None, "xla" or "cudnn". quant_group: int4's group
-    length along the input (quant.int4_group; 0 = per channel)."""
+    attention_impl: "keep" (the config's), None, "xla" or "cudnn". quant_group: int8g's / int4's
+    group length along the input (quant.int4_group; 0 = per channel)."""
     new_cfg = inference_config(cfg, unroll=unroll, fuse=fuse, quant_mode=quant_mode,
                                attention_impl=attention_impl, quant_group=quant_group)
     if cfg.lora_rank:
@@ -122,6 +122,7 @@ SERVING_LAYOUTS = {
     "as_trained": None,  # the training layout unchanged (LoRA adapters, scanned layers)
     "fused": dict(unroll=True, fuse=True),
     "int8": dict(unroll=True, fuse=True, quant_mode="int8"),
+    "int8g": dict(unroll=True, fuse=True, quant_mode="int8g", quant_group=quant.INT8_GROUP),  # scales per 32 inputs
     "int4": dict(unroll=True, fuse=True, quant_mode="int4"),
     "fp8": dict(unroll=True, fuse=True, quant_mode="fp8"),
 }
@@ -190,6 +191,7 @@ def describe(cfg) -> str:
     if cfg.fused_projections:
         parts.append("fused")
     if cfg.weight_quant:
-        parts.append(cfg.weight_quant if cfg.weight_quant != "int4" else f"int4g{cfg.quant_group_size}")
+        grouped = cfg.weight_quant in quant.GROUPED
+        parts.append(f"{cfg.weight_quant.rstrip('g')}g{cfg.quant_group_size}" if grouped else cfg.weight_quant)
     parts.append(cfg.attention_impl or "auto-attn")
     return "+".join(parts)
