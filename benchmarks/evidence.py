@@ -19,10 +19,17 @@ Seeds: round r of every stage runs seed eval_seed(config) + r (training/pipeline
 evaluation stream, disjoint from training and validation), episodes 0..per_cell-1, the same in
 every cell and checkpoint (paired). Tasks: --tasks, default the run's trained tasks (eval_tasks).
 
+Cells by name with options (issue 40): --ensemblers cont,act_temporal,adahorizon,adahorizon_norm,
+adahorizon_norm:source=cont,adahorizon_norm:threshold=calibrated,act_temporal:source=disc,act_decay,
+cogact_norm (names: evla_jax/actions/names.py; the statistics of the normalized variants are the
+checkpoint's; threshold=calibrated runs that ensembler on VALIDATION seeds first, fits the
+Calibrator to its own MADs, writes --out/ensembler_<tag>.json and the export line that deploys it).
 Every episode is appended to --out/episodes.jsonl as its batch completes (evaluation/evidence.py:
 kill -9 at any time, rerun the same command, finished batches are kept, the rest redone). Then
---out/report.md, --out/pareto.png, --out/summary.json are re-made from that log alone, and a
+--out/report.md, --out/pareto.png, --out/summary.json are re-made from that log alone, a
+compressed copy written (--out/episodes.jsonl.gz, and --archive PATH.jsonl.gz for the repo), and a
 record is appended to benchmarks/results/evidence_<platform>.json (--no-write: not).
+`--report --log PATH.jsonl.gz --out DIR` re-makes every table from a compressed log alone.
 """
 
 from __future__ import annotations
@@ -39,6 +46,8 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+from evla_jax.actions.names import NAMES, PAPER_NAMES  # noqa: E402  (no jax import)
+
 TABLES = ("iv", "iii", "thresholds", "quality")
 OOD = ("ood_tasks", "ood_environments", "static_distractors", "dynamic_distractors")
 
@@ -61,8 +70,10 @@ def parse_args(argv=None):
                    help="Table IV: all cells in one batch (one compile) or one batch per cell (wall time "
                         "per cell); default per_cell on cpu, shared on gpu")
     p.add_argument("--tables", default="iv,iii,thresholds,quality")
-    p.add_argument("--ensemblers", default="cont,ar,adahorizon,act_temporal,cogact,hybridvla",
-                   help="Table IV's cells (default: the six of the paper; AdaHorizon is the reference)")
+    p.add_argument("--ensemblers", default=",".join(PAPER_NAMES),
+                   help="Table IV's cells, name[:key=value...] each (default: the six of the paper; AdaHorizon is "
+                        "the reference); any of " + ", ".join(NAMES) + "; threshold=calibrated fits an "
+                        "adahorizon_norm's thresholds on validation episodes first (benchmarks/adahorizon_variants.py)")
     p.add_argument("--tasks", default=None, help="comma-separated task names (default: the run's trained tasks)")
     p.add_argument("--episodes_per_task", type=int, default=None,
                    help="Table IV (and quality) episodes per task and cell (default: >= --iv_min / tasks)")
@@ -82,6 +93,9 @@ def parse_args(argv=None):
     p.add_argument("--grid_thresholds", default="0.015,0.03,0.06")
     p.add_argument("--grid_replans", default="0.03,0.06,0.12")
     p.add_argument("--grid_min_actions", default="2,4")
+    p.add_argument("--grid_ensembler", default="adahorizon",
+                   help="the grid's ensembler: adahorizon (the paper's, raw units) or e.g. adahorizon_norm[:source=cont] "
+                        "(normalized units: give --grid_thresholds / --grid_replans on that scale, e.g. 0.1,0.3,1)")
     p.add_argument("--quality_steps", default="auto",
                    help="'auto' (the run's first and middle saved steps before the final), 'none', or S1,S2")
     p.add_argument("--seed", type=int, default=None, help="override the evaluation seed stream's start")
@@ -94,12 +108,16 @@ def parse_args(argv=None):
                         "(a GPU call resumes what the previous call brought back)")
     p.add_argument("--jax_cache", default=None,
                    help="a folder for JAX's persistent compilation cache (a resumed run skips the compiles)")
-    p.add_argument("--report", action="store_true", help="only re-make the report from --out/episodes.jsonl")
+    p.add_argument("--report", action="store_true",
+                   help="only re-make the report from the episode log (--log, else --out/episodes.jsonl[.gz])")
+    p.add_argument("--log", default=None, help="--report: an episode log (.jsonl.gz) to re-make the tables from alone")
+    p.add_argument("--archive", default=None,
+                   help="also write the compressed episode log here (e.g. benchmarks/results/evidence_iv40_cpu.jsonl.gz)")
     p.add_argument("--no-write", action="store_true", help="append no record to benchmarks/results/")
     a = p.parse_args(argv)
     a.tables = [t for t in a.tables.split(",") if t]
     a.ensemblers = [e for e in a.ensemblers.split(",") if e]
-    if "adahorizon" not in a.ensemblers:
+    if "adahorizon" not in a.ensemblers:  # the plain cell: the paper's, the reference
         p.error("--ensemblers must include adahorizon (the reference of the paired tests)")
     bad = [t for t in a.tables if t not in TABLES]
     if bad:
@@ -144,7 +162,7 @@ def _iii_ensemblers(spec: str) -> list[str]:
     from evla_jax.actions import ensemblers
 
     names = [x.strip() for x in spec.split(",") if x.strip()]
-    bad = [n for n in names if n not in ensemblers.NAMES]
+    bad = [n for n in names if n.split(":")[0] not in ensemblers.NAMES]  # name[:key=value...]
     if not names or bad:
         raise SystemExit(f"--iii_ensemblers {spec!r}: {'unknown ' + ', '.join(bad) if bad else 'empty'}; "
                          f"use names of {', '.join(ensemblers.NAMES)}")
@@ -192,6 +210,7 @@ def main(argv=None):
     if a.jax_cache:
         jax.config.update("jax_compilation_cache_dir", a.jax_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    from benchmarks import adahorizon_variants as AV
     from evla_jax.evaluation import evidence as ev
     from evla_jax.evaluation import policy as P
     from evla_jax.training import pipeline
@@ -287,10 +306,54 @@ def main(argv=None):
         return r["left"] == 0
 
     loaded, complete = {}, {}
+    # Table IV's cells by name with options (adahorizon_variants.py): statistics filled from the
+    # policy; threshold=calibrated fitted first on validation seeds with that ensembler's own MADs
+    stats = None
+    if AV.needs_stats(AV.parse(",".join(a.ensemblers)) + AV.parse(",".join(_iii_ensemblers(a.iii_ensemblers)))
+                      + AV.parse(a.grid_ensembler)):
+        st = getattr(get_policy(final), "statistics", None)
+        stats = None if st is None else (st.action.q01, st.action.q99)
+    calibrated = {}  # AV.short(base) -> the calibrated spec
+
+    def calibrate(sp):
+        """The spec with thresholds fitted on validation episodes of its own ensembler (None: not yet)."""
+        base = AV.calibration_spec(sp)
+        if AV.short(base) in calibrated:
+            return calibrated[AV.short(base)]
+        units = ev.plan("calibrate", final, "in_distribution", tasks, mk([base]),
+                        _per_task(a.calib_episodes_per_task, a.calib_min, len(ind)), a.num_envs, val0, True)
+        if not stage(f"calibrate+{AV.short(base)}", final, units, "iv"):
+            return None
+        cal_recs = [r for u in units for r in log.done[u.uid]]
+        pick, rule = ev.calibrated_pick(cal_recs), "successful validation episodes"
+        if pick is None:  # no validation success (a weak or random policy): said, then fitted on all of them
+            pick, rule = ev.calibrated_pick(cal_recs, include_failures=True), "ALL validation episodes (none succeeded)"
+        from evla_jax.actions import calibrate as calib_lib
+
+        out = calibrated[AV.short(base)] = calib_lib.calibrated_config(base, pick)
+        path = AV.save(a.out, out, {"checkpoint": final, "validation_seed0": val0, "tasks": ind, "fitted_on": rule,
+                                    "episodes": sum(u.size for u in units), "percentiles": [75, 90], "pick": list(pick)})
+        meta.setdefault("calibrated_cells", {})[AV.short(base)] = {"pick": list(pick), "file": path, "rule": rule,
+                                                                 "export": AV.export_command(run, out)}
+        say(f"[calibrate {base['name']}] pick {pick} from {rule} -> {path}\n  deploy: {AV.export_command(run, out)}")
+        return out
+
+    def cells_of(text):
+        """[spec] of a comma list, statistics filled, calibrations run (None where one is unfinished)."""
+        out = [AV.resolve(sp, stats) for sp in AV.parse(text)]
+        return [calibrate(sp) if AV.is_calibrated(sp) else sp for sp in out]
+
+    iv_specs = cells_of(",".join(a.ensemblers))
+    iv_ready = all(sp is not None for sp in iv_specs)
+    q_specs = [AV.resolve(sp, stats) for sp in AV.parse(",".join(a.ensemblers)) if not AV.is_calibrated(sp)]
     if "iv" in a.tables:
-        units = ev.plan("iv", final, "in_distribution", tasks, mk(a.ensemblers),
-                        _per_task(a.episodes_per_task, a.iv_min, len(ind)), a.num_envs, seed0, shared)
-        complete["iv"] = stage("iv", final, units, "iv")
+        if iv_ready:
+            units = ev.plan("iv", final, "in_distribution", tasks, mk(iv_specs),
+                            _per_task(a.episodes_per_task, a.iv_min, len(ind)), a.num_envs, seed0, shared)
+            complete["iv"] = stage("iv", final, units, "iv")
+        else:
+            say("  [iv] waits for its calibration batches (rerun to resume)")
+            complete["iv"] = False
     if "iii" in a.tables:
         ok = True
         # one plan per ensembler (AdaHorizon's units, and a log resumed from an AdaHorizon-only run,
@@ -298,23 +361,29 @@ def main(argv=None):
         suites = OOD if "iv" in a.tables else ("in_distribution",) + OOD
         names = {suite: promptable(final, suite, ev.suite_task_names(suite, tasks)) for suite in suites}
         for ens in _iii_ensemblers(a.iii_ensemblers):
+            (spec,) = cells_of(ens)
+            if spec is None:
+                ok = False
+                continue
             for suite in suites:
-                units = ev.plan("iii", final, suite, names[suite], mk([ens]),
+                units = ev.plan("iii", final, suite, names[suite], mk([spec]),
                                 _per_task(a.iii_episodes_per_task, a.iii_min, len(names[suite])), a.num_envs,
                                 seed0, True) if names[suite] else []
-                ok = stage("iii" if ens == "adahorizon" else f"iii+{ens}", final, units, "iii") and ok
+                ok = stage("iii" if ens == "adahorizon" else f"iii+{AV.short(spec)}", final, units, "iii") and ok
         complete["iii"] = ok
     if "thresholds" in a.tables:
-        cal = ev.plan("calibrate", final, "in_distribution", tasks, mk(["adahorizon"]),
+        (gspec,) = [AV.resolve(sp, stats if sp["name"] != "adahorizon" else None) for sp in AV.parse(a.grid_ensembler)]
+        cal = ev.plan("calibrate", final, "in_distribution", tasks, mk([gspec]),
                       _per_task(a.calib_episodes_per_task, a.calib_min, len(ind)), a.num_envs, val0, True)
-        ok = stage("calibrate", final, cal, "thresholds")
+        ok = stage("calibrate" if gspec == {"name": "adahorizon"} else f"calibrate+{AV.short(gspec)}", final, cal,
+                   "thresholds")
         if ok:
             pick = ev.calibrated_pick([r for u in cal for r in log.done[u.uid]])
             meta["calibrated"] = pick
             say(f"[calibrate] the Calibrator's pick (75th / 90th percentile of the MADs of successful "
                 f"validation episodes): {pick}")
             cells = ev.grid_cells(_floats(a.grid_thresholds), _floats(a.grid_replans),
-                                  [int(x) for x in _floats(a.grid_min_actions)], pick)
+                                  [int(x) for x in _floats(a.grid_min_actions)], pick, gspec)
             units = ev.plan("thresholds", final, "in_distribution", tasks, cells,
                             _per_task(a.thr_episodes_per_task, a.thr_min, len(ind)), a.num_envs, seed0, True)
             ok = stage("thresholds", final, units, "thresholds")
@@ -322,7 +391,7 @@ def main(argv=None):
     if quality:
         ok = True
         for s in quality:
-            units = ev.plan("iv", f"step_{s}", "in_distribution", tasks, mk(a.ensemblers),
+            units = ev.plan("iv", f"step_{s}", "in_distribution", tasks, mk(q_specs),
                             _per_task(a.quality_episodes_per_task, a.quality_min, len(ind)), a.num_envs, seed0, shared)
             ok = stage("iv", f"step_{s}", units, "quality") and ok
         complete["quality"] = ok
@@ -350,7 +419,11 @@ def main(argv=None):
 def report(a, meta):
     from evla_jax.evaluation import evidence, evidence_report
 
-    recs = evidence.read_records(a.out)
+    recs = evidence.read_records(a.log or a.out)
+    if not a.log and os.path.exists(os.path.join(a.out, "episodes.jsonl")):  # the compressed copy (what lands in
+        evidence.write_compressed(recs, os.path.join(a.out, "episodes.jsonl.gz"))  # the repo), the same records
+    if a.archive:
+        evidence.write_compressed(recs, a.archive)
     runs = meta.get("runs", [])
     info = {}
     if runs:
@@ -364,6 +437,8 @@ def report(a, meta):
                     if r.get("seconds") is not None else "(did not finish)") for r in runs),
                 "Calibrator's pick (threshold, replan; min_actions 4)": meta.get("calibrated", "not run")
                 if meta.get("calibrated", "not run") is not None else "none (no validation episode succeeded)",
+                "calibrated cells (fitted on validation seeds; deploy with)": "; ".join(
+                    f"{v['pick']}: {v['export']}" for v in meta.get("calibrated_cells", {}).values()) or "none",
                 "tasks left out (the policy cannot take their instruction)":
                     "; ".join(f"{k}: {v}" for k, v in meta.get("skipped", {}).items()) or "none",
                 "episodes in the log": len(recs)}

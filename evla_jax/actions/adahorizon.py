@@ -154,26 +154,35 @@ def adahorizon(
     config.check(T)
 
     mad = chunk_mad(cont, disc)
+    # NaN mads never count as a replan (a comparison with NaN is False), as in the paper's
+    # Python; NaN after min_actions stops the horizon (mad < threshold is False).
+    horizon, new_state = horizon_rule(mad < config.threshold, mad > config.replan_threshold, state, config)
+    out = AdaHorizonOutput(actions=disc, horizon=horizon, mad=mad)
+    return out, new_state
+
+
+def horizon_rule(extend_ok: Array, over_replan: Array, state: AdaHorizonState,
+                 config: AdaHorizonConfig) -> tuple[Array, AdaHorizonState]:
+    """Algorithm 1's decision from per-step flags, for ONE environment: extend_ok "T" bool (step
+    t may extend the horizon; the paper: mad_t < threshold), over_replan "T" bool (step t counts
+    toward a replan; the paper: mad_t > replan_threshold). Only config's min_actions,
+    max_replan_count and next_task_thresh are read. Returns (horizon int32, new counters).
+    Shared by `adahorizon` and the variants of variants.py, so they differ only in the flags."""
+    T = extend_ok.shape[0]
     t = jnp.arange(T)
     min_actions = jnp.asarray(config.min_actions, jnp.int32)
     head = t < min_actions
-
-    # Replan counters. NaN mads never count (a comparison with NaN is False), as in the paper's
-    # Python; NaN after min_actions stops the horizon (mad < threshold is False).
-    replan = jnp.any(head & (mad > config.replan_threshold)) & (min_actions > 1)
+    replan = jnp.any(head & over_replan) & (min_actions > 1)
     replan_ctr = state.replan_ctr + replan.astype(jnp.int32)
     max_replan_ctr = jnp.maximum(state.max_replan_ctr, replan_ctr)
     whole_chunk = (max_replan_ctr >= config.max_replan_count) & (
         replan_ctr >= config.next_task_thresh
     )
-
-    # Prefix rule: the first min_actions steps always count, then the leading run of mad < threshold.
-    ok = jnp.where(head, True, mad < config.threshold)
+    # Prefix rule: the first min_actions steps always count, then the leading run of extend_ok.
+    ok = jnp.where(head, True, extend_ok)
     horizon = jnp.sum(jnp.cumprod(ok.astype(jnp.int32)))
     horizon = jnp.where(whole_chunk, T, horizon).astype(jnp.int32)
-
-    out = AdaHorizonOutput(actions=disc, horizon=horizon, mad=mad)
-    return out, AdaHorizonState(replan_ctr=replan_ctr, max_replan_ctr=max_replan_ctr)
+    return horizon, AdaHorizonState(replan_ctr=replan_ctr, max_replan_ctr=max_replan_ctr)
 
 
 def reset_episode(state: AdaHorizonState) -> AdaHorizonState:

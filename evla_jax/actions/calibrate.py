@@ -11,6 +11,13 @@ task with at least `min_episodes` successes:
 defaults (AdaHorizonConfig: 0.03 / 0.06). `per_env(tasks)` gives "B" arrays for
 ensemblers.with_thresholds. Plain NumPy: this is bookkeeping between evaluation runs and must not
 run inside a jitted step. Saved as JSON, written atomically.
+
+The units are those of the MADs added: an ensembler's EnsembleOutput.mad is what its thresholds
+are compared with (raw mean |cont - disc| for the paper's adahorizon; the normalized pose MAD for
+variants.adahorizon_norm), so calibrating a variant means feeding it the MADs logged while that
+variant ran. `calibrated_config` puts a pick into an ensembler config {"name", **options};
+`save_ensembler_config` / `load_ensembler_config` store that config (with where its thresholds
+came from) as the file export.py's --ensembler-config takes, so the deployed policy uses them.
 """
 
 from __future__ import annotations
@@ -101,6 +108,46 @@ class Calibrator:
             if os.path.exists(tmp):
                 os.remove(tmp)
             raise
+
+
+def calibrated_config(config: dict, pick) -> dict:
+    """An ensembler config {"name", **options} with the Calibrator's (threshold, replan_threshold)
+    (rounded to 4 significant digits, as the tables print them) in place of its own."""
+    if pick is None:
+        raise ValueError(f"no calibrated thresholds for {config.get('name')!r}: no calibration episode succeeded "
+                         f"(run more validation episodes, or keep the defaults)")
+    t, r = (float(f"{float(x):.4g}") for x in pick)
+    return dict(config, threshold=t, replan_threshold=r)
+
+
+def save_ensembler_config(path: str, config: dict, provenance: dict | None = None) -> None:
+    """Write {"ensembler": config, "calibration": provenance} atomically (JSON)."""
+    if "name" not in config:
+        raise ValueError(f"ensembler config {config} has no 'name'")
+    doc = {"ensembler": {k: (list(v) if isinstance(v, tuple) else v) for k, v in config.items()},
+           "calibration": provenance or {}}
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".ens_", suffix=".json")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(doc, f, indent=2)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def load_ensembler_config(path: str) -> dict:
+    """The {"name", **options} written by save_ensembler_config."""
+    with open(path) as f:
+        doc = json.load(f)
+    cfg = doc.get("ensembler") if isinstance(doc, dict) else None
+    if not isinstance(cfg, dict) or "name" not in cfg:
+        raise ValueError(f"{path} holds no ensembler config (an 'ensembler' object with a 'name'); write it with "
+                         f"calibrate.save_ensembler_config")
+    return cfg
 
 
 def load_thresholds(path: str) -> dict:

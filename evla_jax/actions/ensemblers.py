@@ -14,7 +14,8 @@ this call; the other rows' state is left unchanged and their horizon is 0 (execu
 their actions/mad rows are computed from `pred` but mean nothing). All `step`s are pure and
 jittable; the state is a pytree of fixed-shape arrays.
 
-Names (SPEC sections 3-4, paper Table IV):
+Names (SPEC sections 3-4, paper Table IV; the one list of names, with the variants of
+variants.py, is registry.py's):
   cont          the whole continuous (L1) chunk, horizon K.
   ar            the whole discrete chunk, horizon K.
   adahorizon    paper Algorithm 1 per env (adahorizon.py); thresholds live in the state ("B"),
@@ -48,7 +49,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import inspect
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -60,7 +60,6 @@ from evla_jax.actions import adahorizon as ada
 from evla_jax.actions.normalize import unnormalize
 
 Array = Any
-NAMES = ("cont", "ar", "adahorizon", "act_temporal", "cogact", "hybridvla")
 
 
 @jax.tree_util.register_dataclass
@@ -358,36 +357,24 @@ def make_hybridvla(
     return Ensembler("hybridvla", (), lambda batch: (), step, lambda s, m: s, lambda s, m: s)
 
 
-_FACTORIES = {
-    "cont": make_cont,
-    "ar": make_ar,
-    "adahorizon": make_adahorizon,
-    "act_temporal": make_act_temporal,
-    "cogact": make_cogact,
-    "hybridvla": make_hybridvla,
-}
-
-
 def get_ensembler(name: str, **config) -> Ensembler:
-    """Build an ensembler by name; `config` holds its keyword options (see make_<name>)."""
-    if name not in _FACTORIES:
-        raise ValueError(f"unknown ensembler {name!r}; choose one of {', '.join(NAMES)}")
-    factory = _FACTORIES[name]
-    allowed = set(inspect.signature(factory).parameters)
-    if unknown := set(config) - allowed:
-        raise ValueError(
-            f"ensembler {name!r} has no option(s) {sorted(unknown)}; its options are {sorted(allowed)}"
-        )
-    for key in ("chunk_len", "action_dim"):
-        if key in config:
-            _check_int(key, config[key], 1)
-    ens = factory(**config)
-    return dataclasses.replace(ens, config=tuple(sorted(config.items())))
+    """Build an ensembler by name (any of registry.NAMES); `config` holds its keyword options."""
+    from evla_jax.actions import registry
+
+    return registry.get_ensembler(name, **config)
 
 
 def ensembler_from_config(cfg: Mapping) -> Ensembler:
     """`cfg` = {"name": ..., **options} (a dict or an ml_collections ConfigDict)."""
-    cfg = dict(cfg)
-    if "name" not in cfg:
-        raise ValueError(f"ensembler config {cfg} has no 'name'; one of {', '.join(NAMES)}")
-    return get_ensembler(cfg.pop("name"), **cfg)
+    from evla_jax.actions import registry
+
+    return registry.ensembler_from_config(cfg)
+
+
+def __getattr__(attr):
+    """NAMES is the registry's (evla_jax/actions/registry.py: the one list of names)."""
+    if attr == "NAMES":
+        from evla_jax.actions import registry
+
+        return registry.NAMES
+    raise AttributeError(f"module {__name__!r} has no attribute {attr!r}")

@@ -10,29 +10,36 @@ batching: cells are compared on the same episodes (paired). `seed0` is the calle
 evaluation stream (training.pipeline.eval_seed) for the tables, the validation stream for the
 Calibrator, which must not see the evaluation episodes.
 
-EpisodeLog (episodes.jsonl): one JSON line per episode; a unit's lines are written by ONE append
-and fsync'd. On open, lines that do not parse (a torn last line after kill -9) and units with
-fewer lines than their size are dropped and the file is rewritten atomically without them, so a
-rerun redoes exactly the unfinished units and never duplicates an episode.
+EpisodeLog (episodes.jsonl): one JSON line per episode (stage, checkpoint, suite, task, seed,
+episode, cell, ensembler and its options, success, steps, policy calls, ...); a unit's lines are
+written by ONE append and fsync'd. On open, lines that do not parse (a torn last line after
+kill -9) and units with fewer lines than their size are dropped and the file is rewritten
+atomically without them, so a rerun redoes exactly the unfinished units and never duplicates an
+episode.
 
-This file runs batches and writes the log; tables, tests and plots are evidence_report.py's. It
-imports nothing of evla_jax.training (the benchmarks/ script derives the seeds from the config).
+`write_compressed` keeps the same log as JSON lines .jsonl.gz (what lands in the repo) and
+`read_records` reads either. This file runs batches and writes the log; tables, tests and plots
+are evidence_report.py's. It imports nothing of evla_jax.training (the benchmarks/ script derives
+the seeds from the config).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import json
 import os
+import tempfile
 import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from evla_jax.actions import registry
 from evla_jax.evaluation import rollout, sweep
 from evla_jax.sim import tasks as sim_tasks
 
-ENSEMBLERS = ("cont", "ar", "adahorizon", "act_temporal", "cogact", "hybridvla")  # paper Table IV
+ENSEMBLERS = registry.PAPER_NAMES  # paper Table IV (the variants: registry.NAMES)
 GENERALIZATION = rollout.GENERALIZATION  # paper Table III rows
 PAPER_DEFAULT = {"threshold": 0.03, "replan_threshold": 0.06, "min_actions": 4}  # SPEC section 3
 STAGES = ("iv", "iii", "calibrate", "thresholds")
@@ -61,29 +68,54 @@ class Unit:
 
 
 def cell_params(cell: sweep.Cell) -> dict | None:
-    """AdaHorizon's (threshold, replan_threshold, min_actions) of a cell (None for other ensemblers)."""
-    if cell.ensembler != "adahorizon":
-        return None
+    """AdaHorizon's (threshold, replan_threshold, min_actions) of a cell: the paper's and the
+    variants' with their thresholds as options (None for other ensemblers)."""
     opts = dict(cell.options)
+    if cell.ensembler != "adahorizon" and not (cell.ensembler == "adahorizon_norm" and "threshold" in opts):
+        return None
     p = dict(PAPER_DEFAULT, **{k: opts[k] for k in ("replan_threshold", "min_actions") if k in opts})
     p["threshold"] = float(cell.threshold if cell.threshold is not None else opts.get("threshold", p["threshold"]))
     return {"threshold": float(p["threshold"]), "replan_threshold": float(p["replan_threshold"]),
             "min_actions": int(p["min_actions"])}
 
 
+def cell_options(cell: sweep.Cell) -> dict:
+    """The cell's ensembler options as JSON values (tuples -> lists; its grid threshold included)."""
+    opts = {k: (list(v) if isinstance(v, tuple) else v) for k, v in cell.options}
+    if cell.threshold is not None:
+        opts["threshold"] = float(cell.threshold)
+    return opts
+
+
+def cell_label(cell: sweep.Cell) -> str:
+    """A table's name for the cell (registry.label: statistics left out)."""
+    return registry.label(cell.ensembler, cell_options(cell))
+
+
 def grid_cells(thresholds: Sequence[float], replans: Sequence[float], min_actions: Sequence[int],
-               calibrated: tuple[float, float] | None = None) -> list[sweep.Cell]:
+               calibrated: tuple[float, float] | None = None, spec: dict | None = None) -> list[sweep.Cell]:
     """The AdaHorizon grid as sweep cells: the threshold is a per-env state row (the grid's traced
     axis: one compiled program serves every threshold); each (replan_threshold, min_actions) pair
     is one ensembler group of the same batch (static configuration). `calibrated` (threshold,
-    replan) adds the Calibrator's pick (min_actions 4) as one more cell."""
-    specs = [{"name": "adahorizon", "replan_threshold": float(r), "min_actions": int(m)}
-             for m in min_actions for r in replans]
-    cells = sweep.make_cells(specs, [float(t) for t in thresholds])
+    replan) adds the Calibrator's pick (min_actions 4) as one more cell. `spec` {"name", **options}:
+    a variant's grid instead (adahorizon_norm: its thresholds in normalized units), every point a
+    cell with its thresholds as options (control.Group's per-env rows are the paper's alone)."""
+    spec = dict(spec or {"name": "adahorizon"})
+    if spec["name"] == "adahorizon" and len(spec) == 1:
+        specs = [{"name": "adahorizon", "replan_threshold": float(r), "min_actions": int(m)}
+                 for m in min_actions for r in replans]
+        cells = sweep.make_cells(specs, [float(t) for t in thresholds])
+        if calibrated is not None:
+            t, r = (float(f"{x:.4g}") for x in calibrated)
+            cells += sweep.make_cells([{"name": "adahorizon", "replan_threshold": r}], [t])
+        return cells
+    spec.pop("min_actions", None)  # the grid's axis; the Calibrator's point keeps the default 4, unnamed (the
+    cells = [dict(spec, threshold=float(t), replan_threshold=float(r), min_actions=int(m))  # report's marker)
+             for m in min_actions for r in replans for t in thresholds]
     if calibrated is not None:
         t, r = (float(f"{x:.4g}") for x in calibrated)
-        cells += sweep.make_cells([{"name": "adahorizon", "replan_threshold": r}], [t])
-    return cells
+        cells.append(dict(spec, threshold=t, replan_threshold=r))
+    return sweep.make_cells(cells)
 
 
 def plan(stage: str, checkpoint: str, suite: str, task_names: Sequence[str] | None, cells: Sequence[sweep.Cell],
@@ -169,8 +201,10 @@ def run_unit(policy, unit: Unit, backend: str = "cpu", max_steps: int | None = N
     out = []
     for r in recs:
         calls = int(r["queries"])
+        cell = by_label[r["cell"]]
         out.append(dict(r, stage=unit.stage, checkpoint=unit.checkpoint, unit=unit.uid, unit_size=unit.size,
-                        round=unit.round, key=keys[r["episode"]], params=cell_params(by_label[r["cell"]]),
+                        round=unit.round, key=keys[r["episode"]], params=cell_params(cell),
+                        ensembler_options=cell_options(cell), label=cell_label(cell),
                         policy_calls=calls, steps=int(r["length"]),
                         actions_per_call=(int(r["length"]) / calls) if calls else 0.0,
                         wall_s=wall / unit.size, batch_wall_s=round(wall, 3)))
@@ -247,15 +281,45 @@ class EpisodeLog:
         return [r for recs in self.done.values() for r in recs]
 
 
-def read_records(out_dir: str) -> list[dict]:
-    """Every episode of the complete units in out_dir/episodes.jsonl (read only: torn or partial
-    units are skipped, the file is not rewritten)."""
-    path = os.path.join(out_dir, "episodes.jsonl")
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{path} does not exist: run benchmarks/evidence.py with this --out first")
-    with open(path, "rb") as f:
-        done, _ = _complete_units(f.read())
+def read_records(source: str) -> list[dict]:
+    """Every episode of the complete units of a log (read only: torn or partial units are skipped,
+    nothing is rewritten). `source`: a run's --out folder (its episodes.jsonl, else the compressed
+    episodes.jsonl.gz) or a log file itself (.jsonl or .jsonl.gz, e.g. one under benchmarks/results/)."""
+    path = source
+    if os.path.isdir(source):
+        path = os.path.join(source, "episodes.jsonl")
+        if not os.path.exists(path) and os.path.exists(path + ".gz"):
+            path += ".gz"
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path} does not exist: run benchmarks/evidence.py with this --out first, or "
+                                f"pass the episode log (.jsonl.gz) itself")
+    if path.endswith(".gz"):
+        with gzip.open(path, "rb") as f:
+            data = f.read()
+    else:
+        with open(path, "rb") as f:
+            data = f.read()
+    done, _ = _complete_units(data)
     return [r for recs in done.values() for r in recs]
+
+
+def write_compressed(records: Sequence[dict], path: str) -> str:
+    """The log as JSON lines, gzip-compressed, written atomically (a temporary file in the same
+    folder, then os.replace); mtime 0, so the same records give the same bytes."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".episodes_", suffix=".gz")
+    try:
+        with os.fdopen(fd, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0, filename="") as f:
+            for r in records:
+                f.write((json.dumps(r) + "\n").encode())
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path
 
 
 def _complete_units(data: bytes) -> tuple[dict[str, list[dict]], int]:
@@ -316,14 +380,16 @@ def run_units(policy, units: Sequence[Unit], log: EpisodeLog, *, backend: str = 
     return {"run": ran, "skipped": len(units) - len(todo), "left": 0, "seconds": time.monotonic() - t0}
 
 
-def calibrated_pick(records: Sequence[dict], threshold_pct: float = 75.0, replan_pct: float = 90.0):
+def calibrated_pick(records: Sequence[dict], threshold_pct: float = 75.0, replan_pct: float = 90.0,
+                    include_failures: bool = False):
     """The Calibrator's (threshold, replan_threshold) from the calibration episodes (stage
     "calibrate"), pooled over tasks: one point of the grid, min_actions at the paper's 4. None if
-    no calibration episode succeeded."""
+    no calibration episode succeeded (include_failures: every episode counts, a fallback that the
+    caller must say it used)."""
     from evla_jax.actions.calibrate import Calibrator
 
     cal = Calibrator(threshold_pct=threshold_pct, replan_pct=replan_pct)
     for r in records:
         if r["stage"] == "calibrate" and r.get("mads"):
-            cal.add_episode("all", r["mads"], r["success"])
+            cal.add_episode("all", r["mads"], r["success"] or include_failures)
     return cal.thresholds().get("all")

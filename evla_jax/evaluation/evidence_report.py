@@ -22,12 +22,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from evla_jax.actions import registry
 from evla_jax.evaluation.report import wilson, write_text
 
 # paper Table IV (LIBERO-Spatial) and Table III (real arm, "Ours"), SPEC section 7
-PAPER_IV = {"cont": 95.0, "ar": 96.4, "adahorizon": 96.8, "act_temporal": 95.2, "cogact": 93.6, "hybridvla": 94.2}
-PAPER_IV_NAMES = {"cont": "Cont-L1 (whole chunk)", "ar": "AR (whole discrete chunk)", "adahorizon": "AdaHorizon",
-                  "act_temporal": "ACT temporal ensembling", "cogact": "CogACT", "hybridvla": "HybridVLA (θ=0.8)"}
+PAPER_IV = {n: registry.REGISTRY[n].paper_pct for n in registry.PAPER_NAMES}
+PAPER_IV_NAMES = {n: registry.REGISTRY[n].label for n in registry.NAMES}
 PAPER_III = {"in_distribution": 100.0, "ood_tasks": 90.0, "ood_environments": 67.5, "static_distractors": 80.0,
              "dynamic_distractors": 90.0}
 REF = "adahorizon"
@@ -277,6 +277,48 @@ def table_quality(records: Sequence[dict]) -> tuple[str, dict]:
     return "\n".join(rows), data
 
 
+
+def table_iv_all(records: Sequence[dict], checkpoint: str) -> tuple[str, dict]:
+    """Every Table IV cell, the variants too (issue 40), each paired with Cont-L1, ACT and
+    AdaHorizon (McNemar over the episodes both ran), cost beside it; then successes per task.
+    ("", {}) when the log holds the paper's six cells only (table_iv shows those)."""
+    recs = [r for r in records if r["stage"] == "iv" and r["checkpoint"] == checkpoint]
+    cells = list(dict.fromkeys(r["cell"] for r in recs))
+    if all(c in PAPER_IV for c in cells):
+        return "", {}
+    cells.sort(key=lambda c: (c not in PAPER_IV, list(PAPER_IV).index(c) if c in PAPER_IV else 0))
+    by = {c: [r for r in recs if r["cell"] == c] for c in cells}
+    name = {c: by[c][0].get("label") or PAPER_IV_NAMES.get(c, c) for c in cells}
+
+    def vs(c, other):
+        if other not in by or other == c:
+            return None, "—"
+        pt = paired(recs, c, other)
+        return pt, f"{_p(pt['p'])} ({pt['a_only']} / {pt['b_only']})"
+
+    rows = ["| ensembler | success % [95% Wilson] | n | vs Cont-L1: p (this-only / Cont-only wins) | vs ACT: p "
+            "(this-only / ACT-only) | vs AdaHorizon: p (this-only / AdaHorizon-only) | policy calls / episode | "
+            "actions / call |", "|---|---|---|---|---|---|---|---|"]
+    data = {}
+    for c in cells:
+        st = cell_stats(by[c])
+        (pc, tc), (pa, ta), (pr, tr) = vs(c, "cont"), vs(c, "act_temporal"), vs(c, REF)
+        data[c] = dict(st, label=name[c], vs_cont=pc, vs_act=pa, vs_adahorizon=pr)
+        rows.append(f"| {name[c]} | {_pct(st)} | {st['episodes']} | {tc} | {ta} | {tr} | "
+                    f"{st['calls_per_episode']:.1f} | {st['actions_per_call']:.2f} |")
+    tasks = list(dict.fromkeys(r["task"] for r in recs))
+    rows += ["", "Successes per task (of the episodes each cell ran there):", "",
+             "| task | " + " | ".join(name[c] for c in cells) + " |", "|---" * (len(cells) + 1) + "|"]
+    for t in tasks:
+        cols = []
+        for c in cells:
+            rt = [r for r in by[c] if r["task"] == t]
+            cols.append(f"{sum(bool(r['success']) for r in rt)} / {len(rt)}")
+            data[c].setdefault("per_task", {})[t] = [sum(bool(r["success"]) for r in rt), len(rt)]
+        rows.append(f"| {t} | " + " | ".join(cols) + " |")
+    return "\n".join(rows), data
+
+
 def make_report(records: Sequence[dict], out_dir: str, final: str | None = None, meta: dict | None = None) -> dict:
     """Write out_dir/report.md and out_dir/pareto.png from `records`; return the numbers."""
     if not records:
@@ -291,10 +333,14 @@ def make_report(records: Sequence[dict], out_dir: str, final: str | None = None,
     iii_more = {c: table_iii(records, final, c) for c in iii_cells(records, final) if c != REF}
     thr, pts = table_thresholds(records, final)
     q, q_d = table_quality(records)
-    md += ["## Table IV: ensemblers, in-distribution suite (paired episodes)", "", iv if iv_d else "(not run)", "",
-           "## Table III: generalization (AdaHorizon)", "", iii if iii_d else "(not run)", ""]
+    md += ["## Table IV: ensemblers, in-distribution suite (paired episodes)", "", iv if iv_d else "(not run)", ""]
+    iv_all, iv_all_d = table_iv_all(records, final)
+    if iv_all_d:
+        md += ["## Table IV with the variants (issue 40), paired with Cont-L1, ACT and AdaHorizon", "", iv_all, ""]
+    md += ["## Table III: generalization (AdaHorizon)", "", iii if iii_d else "(not run)", ""]
     for c, (t, _) in iii_more.items():
-        md += [f"## Table III with {PAPER_IV_NAMES.get(c, c)}", "", t, ""]
+        lab = next((r.get("label") for r in records if r["cell"] == c and r.get("label")), None)
+        md += [f"## Table III with {PAPER_IV_NAMES.get(c) or lab or c}", "", t, ""]
     md += ["## AdaHorizon thresholds", "", thr if pts else "(not run)", ""]
     png = plot_pareto(pts, os.path.join(out_dir, "pareto.png"), f"AdaHorizon grid, {final}",
                       others={c: d for c, d in iv_d.items() if c != REF}) if pts else None
@@ -305,5 +351,6 @@ def make_report(records: Sequence[dict], out_dir: str, final: str | None = None,
     os.chmod(write_text(os.path.join(out_dir, "report.md"), text), 0o644)
     if png:
         os.chmod(png, 0o644)
-    return {"checkpoint": final, "iv": iv_d, "iii": iii_d, "iii_by_ensembler": {c: d for c, (_, d) in iii_more.items()},
+    return {"checkpoint": final, "iv": iv_d, "iv_all": iv_all_d, "iii": iii_d,
+            "iii_by_ensembler": {c: d for c, (_, d) in iii_more.items()},
             "thresholds": pts, "quality": q_d, "markdown": text, "pareto_png": png}

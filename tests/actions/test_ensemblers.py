@@ -14,11 +14,12 @@ import numpy as np
 import pytest
 
 from evla_jax.actions import ensemblers as ens
+from evla_jax.actions import registry
 from evla_jax.actions.normalize import unnormalize
 from evla_jax.types import PolicyOutput
 
 K, D, B = 8, 7, 3
-ENS = {n: ens.get_ensembler(n) for n in ens.NAMES}
+ENS = {n: ens.get_ensembler(n) for n in registry.PAPER_NAMES}  # the variants: test_variants.py
 STEP = {n: jax.jit(e.step) for n, e in ENS.items()}
 RESET = {n: jax.jit(e.reset) for n, e in ENS.items()}
 ALL = np.ones((B,), bool)
