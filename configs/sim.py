@@ -3,6 +3,7 @@
 
   python train.py --config=configs/sim.py            # CPU-sized model (:cpu); resumes if interrupted
   python train.py --config=configs/sim.py:gpu        # the `small` model, longer schedule, for a GPU
+  python train.py --config=configs/sim.py:cpu_looks  # the CPU default + randomized looks, augmentation, 12 tasks
   python train.py --config=configs/sim.py:debug      # the tiny model, a few steps (tests)
   python train.py --config=configs/sim.py:gpu --config.data.source=memory   # collect into RAM, no TF
 """
@@ -129,6 +130,12 @@ def get_config(variant: str = "cpu"):
         c.data.head_frames = 8
         c.data.head_repeat = 3
         c.eval.ensembler = "act_temporal"
+        # half of the training episodes under the training randomization of the scene's look
+        # (colours, light, texture, camera pose over ranges disjoint from ood_env's, sim/layout.py):
+        # on the CPU model it raised new-environment success from 19% to 40-46% of 72 validation
+        # episodes (docs/learning.md 2.11), at an in-distribution cost that the CPU budget's steps
+        # do not pay back; this recipe has the steps and the model. Unmeasured on this model
+        c.collect.appearance = "train_half"
         c.collect.episodes = 150
         c.collect.val_episodes = 3
         c.collect.num_envs = 51  # 150 + 3 = 3 batches of 51
@@ -139,6 +146,19 @@ def get_config(variant: str = "cpu"):
         c.train.eval_every = 1500
         c.eval.episodes_per_task = 50
         c.eval.num_envs = 50
+    elif variant == "cpu_looks":
+        # the CPU default plus what raised new-environment success most in the ablation of
+        # docs/learning.md 2.11 (validation seeds, 72 episodes a suite): half of the episodes under the
+        # training randomization of the look (disjoint from ood_env's ranges), image augmentation,
+        # all twelve tasks (46 episodes each). On the default's six tasks: 45.8% on ood_env where the
+        # default has 19.4%, but 50.0% in distribution (default 63.9%) and 14.6% on unseen tasks
+        # (25.0%): not the default. Its own evaluation runs all twelve tasks it trains on
+        c = get_config("cpu")
+        c.name, c.workdir = "sim_cpu_looks", "runs/sim_cpu_looks"
+        c.collect.appearance = "train_half"
+        c.collect.tasks = ""
+        c.data.augment = True
+        c.data.datasets = [("evla_sim_real12_56px_looks", 1.0)]
     elif variant == "debug":
         c.model.size = "debug"
         c.model.overrides.use_proprio = False
@@ -156,5 +176,5 @@ def get_config(variant: str = "cpu"):
         c.eval.episodes_per_task = 1
         c.eval.num_envs = 2
     else:
-        raise ValueError(f"unknown variant {variant!r}: use cpu, gpu or debug")
+        raise ValueError(f"unknown variant {variant!r}: use cpu, cpu_looks, gpu or debug")
     return c
