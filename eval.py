@@ -31,34 +31,53 @@ cli.check_config_flag()
 from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
+from evla_jax.actions.names import NAMES, PAPER_NAMES  # noqa: E402  (no jax import)
 from evla_jax.training.run_status import eval_seed, trained_tasks  # noqa: E402  (no jax import)
 
-ALL = "cont,ar,adahorizon,act_temporal,cogact,hybridvla"
+ALL = ",".join(PAPER_NAMES)  # paper Table IV; any of evla_jax/actions/names.py NAMES may be named
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Training config (defaults for eval and workdir).")
 _CKPT = flags.DEFINE_string("checkpoint", None, "Run workdir or its checkpoints/ folder (policy=vla).")
-_STEP = flags.DEFINE_integer("step", None, "Checkpoint step (default: the latest).")
+_STEP = flags.DEFINE_integer("step", None, "Checkpoint step (default: the latest).", lower_bound=0)
 _POLICY = flags.DEFINE_enum("policy", "vla", ["vla", "expert", "zero"], "What to evaluate.")
 _BENCH = flags.DEFINE_enum("benchmark", "sim", ["sim", "libero"], "The arm's twin or LIBERO.")
-_ENS = flags.DEFINE_string("ensemblers", None, f"Comma-separated ensemblers (default: {ALL}).")
+_ENS = flags.DEFINE_string("ensemblers", None, f"Comma-separated ensemblers (default: {ALL}; any of "
+                           f"{', '.join(NAMES)}, e.g. adahorizon_norm:source=cont).")
 _THR = flags.DEFINE_string("thresholds", "", "AdaHorizon threshold grid, e.g. 0.01,0.03,0.05.")
 _SUITES = flags.DEFINE_string("suites", None, "Suites (Table III names) or 'generalization'.")
 _TASKS = flags.DEFINE_string("tasks", "", "Only these task names (comma-separated).")
 _SEEDS = flags.DEFINE_string("seeds", "", "Comma-separated seeds (default: the config's evaluation seed, "
                              "config.seed + 200000, disjoint from the training and validation episodes).")
-_EPISODES = flags.DEFINE_integer("episodes_per_task", None, "Episodes per task, cell and seed.")
-_NUM_ENVS = flags.DEFINE_integer("num_envs", None, "Environments per batch.")
+_EPISODES = flags.DEFINE_integer("episodes_per_task", None, "Episodes per task, cell and seed.", lower_bound=1)
+_NUM_ENVS = flags.DEFINE_integer("num_envs", None, "Environments per batch.", lower_bound=1)
 _BACKEND = flags.DEFINE_enum("backend", "auto", ["auto", "cpu", "mjx"], "Rollout path.")
-_RENDER = flags.DEFINE_integer("render_size", 0, "Camera image size (0: the policy's image size).")
+_RENDER = flags.DEFINE_integer("render_size", 0, "Camera image size (0: the policy's image size).", lower_bound=0)
 _LAYOUT = flags.DEFINE_enum("serving_layout", "auto", ["auto", "fused", "int8", "int4", "fp8", "as_trained"],
                             "The policy's serving layout (auto: what export.py serves, evla_jax/serving.py).")
-_MAX_STEPS = flags.DEFINE_integer("max_steps", 0, "Cap every task's episode length (0: the task's).")
-_VIDEOS = flags.DEFINE_integer("videos", 2, "Sample episodes per cell saved as gifs (first task).")
+_MAX_STEPS = flags.DEFINE_integer("max_steps", 0, "Cap every task's episode length (0: the task's).", lower_bound=0)
+_VIDEOS = flags.DEFINE_integer("videos", 2, "Sample episodes per cell saved as gifs (first task).", lower_bound=0)
 _OUT = flags.DEFINE_string("out", None, "Folder for run folders (default: <the checkpoint's run folder>/eval, else <workdir>/eval).")
 _NAME = flags.DEFINE_string("name", None, "Run folder name (default eval_<time>).")
 _LIBERO = flags.DEFINE_string("libero_suites", "libero_spatial", "LIBERO suites (benchmark=libero).")
-_TRIALS = flags.DEFINE_integer("trials", 50, "LIBERO trials per task.")
-_WORKERS = flags.DEFINE_integer("workers", 0, "LIBERO worker processes (0: one per core).")
+_TRIALS = flags.DEFINE_integer("trials", 50, "LIBERO trials per task.", lower_bound=1)
+_WORKERS = flags.DEFINE_integer("workers", 0, "LIBERO worker processes (0: one per core).", lower_bound=0)
 flags.DEFINE_bool("debug", False, "Show tracebacks instead of one-line errors (or EVLA_DEBUG=1).")
+
+
+def _numbers(kind):
+    def ok(text):
+        try:
+            [kind(x) for x in text.split(",") if x.strip()]
+        except ValueError:
+            return False
+        return True
+    return ok
+
+
+# checked while the flags are parsed: one line naming the flag (exit 2), before any import or work
+flags.register_validator("seeds", _numbers(int), message="--seeds takes comma-separated integers, e.g. "
+                         "--seeds=200007,200008")
+flags.register_validator("thresholds", _numbers(float), message="--thresholds takes comma-separated numbers, "
+                         "e.g. --thresholds=0.01,0.03,0.05")
 
 
 def parse_ensemblers(text: str):

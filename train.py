@@ -65,6 +65,7 @@ def already_complete(config) -> bool:
 def main(argv):
     del argv
     config = _CONFIG.value
+    cli.check_workdir(config.workdir)  # before collecting data or compiling anything
     if jax_process_count_is_one() and already_complete(config):
         return 0
     cli.host_devices(config.train.get("host_devices", 0))

@@ -42,7 +42,7 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-ENSEMBLERS = ("cont", "ar", "adahorizon", "act_temporal", "cogact", "hybridvla")
+from evla_jax.actions.names import PAPER_NAMES as ENSEMBLERS  # noqa: E402  paper Table IV
 
 
 def parse_args(argv=None):

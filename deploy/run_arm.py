@@ -68,6 +68,11 @@ def parse_args(argv=None):
                    help="s; --async drops a chunk whose observation is older than this when it arrives")
     p.add_argument("--policy-delay-ms", type=float, default=0.0,
                    help="make every policy call take at least this long (a slow GPU or link stand-in)")
+    from evla_jax.actions.names import NAMES as ENSEMBLERS  # the one list (no jax import)
+
+    p.add_argument("--ensembler", choices=ENSEMBLERS, default=None,
+                   help="the ensembler the exported --policy must carry (it is compiled into the export: "
+                        "python -m evla_jax.export --ensembler NAME [--ensembler-config JSON]); default: the export's")
     p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors (or EVLA_DEBUG=1)")
     return p.parse_args(argv)
 
@@ -85,10 +90,31 @@ def check_arguments(a) -> None:
         present = sorted(p for g in SERIAL_GLOBS for p in glob.glob(g))
         raise ValueError(f"serial port {a.port} does not exist: plug in the arm's Arduino and pass its port "
                          f"with --port (present: {', '.join(present) or 'none'}), or use --dry-run")
+    for flag, value, ok, want in (("--hz", a.hz, a.hz > 0, "a rate > 0, e.g. --hz=10"),
+                                  ("--max-steps", a.max_steps, a.max_steps is None or a.max_steps >= 1, "a count >= 1"),
+                                  ("--camera-max-age", a.camera_max_age, a.camera_max_age > 0, "seconds > 0"),
+                                  ("--sim-image-size", a.sim_image_size, a.sim_image_size >= 8, "pixels >= 8"),
+                                  ("--max-chunk-age", a.max_chunk_age, a.max_chunk_age > 0, "seconds > 0"),
+                                  ("--policy-delay-ms", a.policy_delay_ms, a.policy_delay_ms >= 0, "ms >= 0"),
+                                  ("--seed", a.seed, a.seed >= 0, "an integer >= 0")):
+        if not ok or value != value:  # value != value: NaN
+            raise ValueError(f"{flag}={value}: pass {want}")
     spec = a.policy
     if spec not in ("auto", "expert") and not spec.startswith(("ws://", "wss://")) and not os.path.isdir(spec):
         raise ValueError(f"--policy={spec}: no such folder; export one first (python -m evla_jax.export "
                          f"--checkpoint=RUN_DIR --out={spec}), or pass ws://HOST:PORT, expert or auto")
+    manifest = os.path.join(spec, "manifest.json")
+    if getattr(a, "ensembler", None) and os.path.isfile(manifest):
+        try:
+            with open(manifest) as f:
+                has = (json.load(f).get("policy") or {}).get("ensembler")
+        except (ValueError, AttributeError):
+            raise ValueError(f"--policy={spec}: its manifest.json is not a valid export manifest; re-export "
+                             f"it (python -m evla_jax.export --checkpoint=RUN_DIR --out={spec} --overwrite)") from None
+        if has != a.ensembler:
+            raise ValueError(f"--ensembler={a.ensembler}: the export {spec} carries {has!r} (compiled in); re-export "
+                             f"with python -m evla_jax.export --checkpoint=RUN_DIR --out=DIR --ensembler={a.ensembler} "
+                             f"(calibrated thresholds: --ensembler-config JSON), or drop --ensembler")
 
 
 def async_options(a, robot, policy, cfg, held: dict):

@@ -6,16 +6,23 @@ never sees half of it. A `kill -9` leaves that folder behind; the next writer of
 removes the ones whose process is gone (same host only: on a shared filesystem another host's
 pid means nothing here), so a rerun starts clean instead of piling up partial copies.
 
-This module must not know what is inside the folders.
+Replacing a folder (`--overwrite`) goes through `check_replace` (before any work: refuses a
+folder this project did not write, so a user's files are never deleted) and `swap_in` (the one
+folder swap: old folder aside, new one renamed in, old one removed). A writer says which folders
+are its own with a predicate or the marker file it leaves (`write_marker`, MARKER).
+
+This module must not know what is inside the folders beyond the marker a writer names.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
 import socket
 import uuid
+from typing import Callable, Optional
 
 _HOST = re.sub(r"[^A-Za-z0-9_]", "_", socket.gethostname())[:32] or "host"
 
@@ -49,3 +56,74 @@ def remove_stale(final_path: str, tag: str = "") -> list[str]:
             shutil.rmtree(os.path.join(parent, name), ignore_errors=True)
             removed.append(name)
     return removed
+
+
+# ----------------------------------------------------------------------------- replacing a folder
+
+MARKER = ".evla_jax_written"  # left by a writer in each folder it writes: the folder is its own
+
+
+def write_marker(folder: str, writer: str) -> None:
+    """Mark `folder` as written by `writer` (a module name), so a later --overwrite may replace it."""
+    with open(os.path.join(folder, MARKER), "w") as f:
+        json.dump({"writer": writer}, f)
+
+
+def has_marker(folder: str) -> bool:
+    return os.path.isfile(os.path.join(folder, MARKER))
+
+
+def _listing(folder: str) -> tuple[int, list[str]]:
+    names = []
+    for d, _, files in os.walk(folder):
+        names += [os.path.relpath(os.path.join(d, f), folder) for f in files]
+    return len(names), sorted(names)[:3]
+
+
+def _a(what: str) -> str:
+    return f"{'an' if what[:1].lower() in 'aeiou' else 'a'} {what}"
+
+
+def check_replace(final: str, overwrite: bool, owned: Callable[[str], bool] = has_marker, *,
+                  what: str = "folder", flag: str = "--out") -> None:
+    """Before any work: refuse to write over `final` unless it is absent, or `overwrite` is set
+    and `final` is a folder this project wrote (`owned(final)`) or an empty one. Raises
+    FileExistsError naming the folder and the fix; deletes nothing."""
+    final = os.path.abspath(final)
+    if not os.path.lexists(final):
+        return
+    if not overwrite:
+        raise FileExistsError(f"{flag}={final} exists already: pass --overwrite to replace it, or another {flag}")
+    if os.path.islink(final) or not os.path.isdir(final):
+        raise FileExistsError(f"{flag}={final} is a file or a link, not {_a(what)} that evla_jax wrote: "
+                              f"--overwrite will not delete it; pass another {flag}")
+    if owned(final):
+        return
+    n, first = _listing(final)
+    if n == 0 and not os.listdir(final):
+        return
+    raise FileExistsError(f"{flag}={final} is not {_a(what)} that evla_jax wrote (it holds {n} files, e.g. "
+                          f"{first}): --overwrite replaces only evla_jax's own output, nothing was "
+                          f"deleted; pass another {flag}, or move that folder away yourself")
+
+
+def swap_in(tmp: str, final: str, owned: Optional[Callable[[str], bool]] = None, *,
+            what: str = "folder", flag: str = "--out") -> str:
+    """Rename the complete folder `tmp` to `final`; an existing `final` (checked again with
+    check_replace's rule when `owned` is given: it may have appeared while writing) is renamed
+    aside first and removed after, so `final` is always one whole folder. Returns `final`."""
+    final = os.path.abspath(final)
+    if os.path.lexists(final):
+        if owned is not None:
+            check_replace(final, True, owned, what=what, flag=flag)
+        old = f"{tmp}.old"
+        os.rename(final, old)
+        try:
+            os.rename(tmp, final)
+        except BaseException:
+            os.rename(old, final)  # put the old one back: nothing lost
+            raise
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(tmp, final)
+    return final

@@ -236,6 +236,36 @@ def _versions() -> dict:
             "numpy": np.__version__, "python": sys.version.split()[0]}
 
 
+def is_export(folder: str) -> bool:
+    """Whether `folder` is an exported policy this module wrote (its manifest.json names a format,
+    its files and a policy): the only kind of folder --overwrite replaces."""
+    try:
+        with open(os.path.join(folder, MANIFEST_FILE), encoding="utf-8") as f:
+            m = json.load(f)
+    except (OSError, ValueError):
+        return False
+    return isinstance(m, dict) and {"format", "files", "policy"} <= set(m)
+
+
+def check_out(out_dir: str, overwrite: bool) -> None:
+    """--out may be new, or (with --overwrite) an earlier export or an empty folder; anything else
+    (a user's folder, a file) is refused before any work, and nothing is deleted."""
+    atomic.check_replace(out_dir, overwrite, is_export, what="policy export", flag="--out")
+
+
+def parse_ensembler_config(text: str) -> dict:
+    """--ensembler-config's JSON object, or ValueError naming the flag and the fix."""
+    try:
+        value = json.loads(text)
+    except ValueError as e:
+        raise ValueError(f"--ensembler-config={text!r} is not valid JSON ({e}): pass a JSON object, "
+                         f"e.g. --ensembler-config='{{\"threshold\": 0.03}}'") from None
+    if not isinstance(value, dict):
+        raise ValueError(f"--ensembler-config={text!r} is a JSON {type(value).__name__}, not an object: pass "
+                         f"e.g. --ensembler-config='{{\"threshold\": 0.03}}'")
+    return value
+
+
 def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer_path: Optional[str],
                   out_dir: str, *, ensembler: str = "adahorizon", ensembler_config: Optional[dict] = None,
                   dataset: Optional[str] = None, action_mode: Optional[str] = None,
@@ -256,11 +286,10 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
     from jax import export as jexport
     from safetensors.numpy import save_file
 
-    from evla_jax.actions.ensemblers import get_ensembler
+    from evla_jax.actions import registry
 
     out_dir = os.path.abspath(out_dir)
-    if os.path.exists(out_dir) and not overwrite:
-        raise FileExistsError(f"{out_dir} exists already: pass overwrite=True (--overwrite) or another --out")
+    check_out(out_dir, overwrite)  # before any work; --overwrite replaces only an export
     if not 0.0 < center_crop_scale <= 1.0:
         raise ValueError(f"center_crop_scale={center_crop_scale} must be in (0, 1] (0.9: OpenVLA's eval crop)")
     dataset, entry = select_statistics(statistics, dataset)
@@ -274,9 +303,14 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
                              f"'delta' or 'absolute' (--action-mode)") from None
     if action_mode not in ("delta", "absolute"):
         raise ValueError(f"action_mode={action_mode!r}: use 'delta' or 'absolute'")
-    ens_cfg = dict(ensembler_config or {})
-    ens = get_ensembler(ensembler, chunk_len=model_config.chunk_len, action_dim=model_config.action_dim,
-                        **ens_cfg)
+    # any registered ensembler by name (actions/registry.py); the variants that judge the heads in
+    # normalized units get this dataset's q01 / q99, and the manifest keeps the full config
+    # (statistics and calibrated thresholds included), from which registry.build rebuilds it
+    a_q01, a_q99, _ = _stat_arrays(entry, "action", model_config.action_dim,
+                                   [True] * (model_config.action_dim - 1) + [False])
+    ens, ens_cfg = registry.build(ensembler, ensembler_config or {}, chunk_len=model_config.chunk_len,
+                                  action_dim=model_config.action_dim, q01=a_q01, q99=a_q99)
+    ens_cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in ens_cfg.items() if k != "name"}
     S = int(input_image_size or model_config.image_size)
     if serving_layout == "auto" and _existing_layout(model_config):
         layout, why = _existing_layout(model_config), {"rule": "the model was already in this layout"}
@@ -357,13 +391,7 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
             manifest["files"][fname] = {"sha256": _sha256(p), "bytes": os.path.getsize(p)}
         with open(os.path.join(tmp, MANIFEST_FILE), "w") as f:
             json.dump(manifest, f, indent=2)
-        if os.path.exists(out_dir):  # overwrite: move the old folder aside, then swap
-            old = f"{tmp}.old"
-            os.rename(out_dir, old)
-            os.rename(tmp, out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.rename(tmp, out_dir)
+        atomic.swap_in(tmp, out_dir, is_export, what="policy export")  # overwrite: only an export
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -397,6 +425,8 @@ def main(argv=None) -> int:
                    help="the measured table 'auto' reads (default: benchmarks/results/serving_layouts.json)")
     p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors (or EVLA_DEBUG=1)")
     a = p.parse_args(argv)
+    ens_cfg = parse_ensembler_config(a.ensembler_config)  # bad input said before the restore
+    check_out(a.out, a.overwrite)
     if not os.path.isdir(a.checkpoint):
         raise ValueError(f"--checkpoint={a.checkpoint}: no such folder; pass a run's workdir (train.py's "
                          f"--config.workdir, e.g. runs/sim_cpu) or its checkpoints/ folder")
@@ -410,7 +440,7 @@ def main(argv=None) -> int:
     tokenizer = a.tokenizer or cfg.get("model", {}).get("tokenizer")
     ensembler = a.ensembler or (cfg.get("eval") or {}).get("ensembler") or "adahorizon"
     out = export_policy(graphdef, params, mcfg, meta["dataset_statistics"], tokenizer, a.out,
-                        ensembler=ensembler, ensembler_config=json.loads(a.ensembler_config),
+                        ensembler=ensembler, ensembler_config=ens_cfg,
                         dataset=a.dataset, action_mode=a.action_mode, input_image_size=a.input_size,
                         center_crop_scale=crop, platforms=tuple(a.platforms.split(",")),
                         overwrite=a.overwrite, serving_layout=a.serving_layout,

@@ -144,6 +144,41 @@ def _read_manifest(directory: str, path: str) -> dict:
     return manifest
 
 
+def _positive_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v > 0
+
+
+def _check_against_artifact(directory: str, manifest: dict, step_exp) -> None:
+    """The manifest's sizes (frame side, tokens, chunk, action and proprio dims) are what the
+    artifact's own input and output shapes say. The manifest is not covered by the checksums, so an
+    edited one would otherwise fail deep inside the call as a JAX shape mismatch."""
+    fix = (f"the manifest was edited or belongs to another export: re-export the policy "
+           f"(python -m evla_jax.export --checkpoint=RUN --out={directory} --overwrite)")
+    m, p = manifest["model"], manifest["policy"]
+    sizes = {"policy.input_image_size": p["input_image_size"], "model.max_tokens": m["max_tokens"],
+             "model.chunk_len": m["chunk_len"], "model.action_dim": m["action_dim"]}
+    if m.get("use_proprio"):
+        sizes["model.proprio_dim"] = m["proprio_dim"]
+    bad = [f"{k}={v!r}" for k, v in sizes.items() if not _positive_int(v)]
+    if bad:
+        raise ExportError(f"{directory}/{MANIFEST_FILE}: {', '.join(bad)} must be positive integers; {fix}")
+    try:
+        (_, _, inputs), _ = jax.tree_util.tree_unflatten(step_exp.in_tree, step_exp.in_avals)
+        _, outputs = jax.tree_util.tree_unflatten(step_exp.out_tree, step_exp.out_avals)
+        have = {"policy.input_image_size": inputs["image"].shape[1], "model.max_tokens": inputs["tokens"].shape[1],
+                "model.chunk_len": outputs["actions"].shape[1], "model.action_dim": outputs["actions"].shape[2]}
+        if "model.proprio_dim" in sizes:
+            have["model.proprio_dim"] = inputs["proprio"].shape[1] if "proprio" in inputs else None
+        use = {"use_wrist": "wrist_image" in inputs, "use_proprio": "proprio" in inputs}
+    except (KeyError, IndexError, TypeError, ValueError) as e:
+        raise ExportError(f"{directory}: policy_step.jaxexport does not have the calling convention of "
+                          f"evla_jax/export.py ({type(e).__name__}: {e}); re-export the policy") from None
+    wrong = [f"{k}={sizes[k]} (the artifact's is {have[k]})" for k in have if have[k] != sizes[k]]
+    wrong += [f"model.{k}={m.get(k)!r} (the artifact's is {v})" for k, v in use.items() if bool(m.get(k)) != v]
+    if wrong:
+        raise ExportError(f"{directory}/{MANIFEST_FILE} says {'; '.join(wrong)}: {fix}")
+
+
 class ExportedPolicy:
     def __init__(self, directory: str, manifest: dict, step_exp, init_exp, params: list, tokenizer):
         self.directory, self.manifest = directory, manifest
@@ -194,6 +229,7 @@ class ExportedPolicy:
             raise ExportError(f"{directory}: the artifact cannot be read by jax {jax.__version__} "
                               f"(written by jax {made}): {type(e).__name__}: {e}. Serialized exports "
                               f"have a compatibility window; re-export with this jax") from e
+        _check_against_artifact(directory, manifest, step_exp)
         tensors = load_file(os.path.join(directory, manifest["params"]["file"]))
         names = manifest["params"]["names"]
         missing = [n for n in names if n not in tensors]

@@ -9,6 +9,12 @@ Layouts (as LeRobot's writer lays them out; `meta/info.json` says which and hold
   v3.0   meta/episodes/chunk-XXX/file-XXX.parquet (one row per episode: its data file, and per
          camera its video file and from_timestamp), meta/tasks.parquet; data and video files hold
          many episodes: a row's video frame is at from_timestamp + the row's timestamp
+Cameras are features of dtype "video" (mp4 files) or "image" (PNG/JPEG bytes in the parquet rows,
+HF datasets' Image layout {bytes, path}, as LeRobot writes with use_videos=False); both are read.
+Every file the dataset names (info.json, the metadata, each data parquet's footer, each mp4's box
+structure) is checked when the source opens, before statistics or training start: a truncated or
+corrupt one is one error naming the file. Rows are served sorted by frame_index within an episode
+(a data file need not hold them in order).
 Which feature is which is a DatasetSpec whose keys are LeRobot's column names (`lerobot_spec`):
 image_key the third-person camera, wrist_key the wrist camera, state_key / action_key the vectors,
 action_mode delta or absolute. The reader serves loader.DataIterator as rlds.RLDSDataset and
@@ -53,19 +59,107 @@ def default_name(root: str) -> str:
     return "lerobot_" + "".join(ch if ch.isalnum() or ch in "-_." else "_" for ch in base)
 
 
+CAMERA_DTYPES = ("video", "image")
+_FIX = "re-download or re-copy the dataset (the file is truncated or corrupt)"
+
+
 def _read_json(path: str, what: str):
     if not os.path.isfile(path):
         raise FileNotFoundError(f"LeRobot dataset has no {what} {path!r}: is this a LeRobotDataset root "
                                 f"(the folder holding meta/, data/, videos/)?")
-    with open(path) as f:
-        return json.load(f)
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path} is not valid JSON ({e}): {_FIX}") from None
 
 
 def _read_jsonl(path: str) -> List[dict]:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"LeRobot v2.1 dataset has no {path!r}; the dataset is incomplete")
-    with open(path) as f:
-        return [json.loads(line) for line in f if line.strip()]
+    out = []
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for i, line in enumerate(f, start=1):
+            if line.strip():
+                try:
+                    out.append(json.loads(line))
+                except json.JSONDecodeError as e:
+                    raise ValueError(f"{path} line {i} is not valid JSON ({e}): {_FIX}") from None
+    return out
+
+
+def _short(e: BaseException) -> str:
+    text = next((ln.strip() for ln in str(e).splitlines() if ln.strip()), "")
+    return f"{type(e).__name__}: {text[:160]}"
+
+
+def _read_parquet(pq, path: str, columns=None, what: str = "parquet file"):
+    """pyarrow's read_table, with a truncated or corrupt file said in one line naming it."""
+    try:
+        return pq.read_table(path, columns=columns)
+    except (OSError, ValueError) as e:  # pyarrow.ArrowInvalid is a ValueError, ArrowIOError an OSError
+        raise ValueError(f"{path}: the {what} does not read ({_short(e)}): {_FIX}") from None
+
+
+_CHECKED: set = set()  # (path, size, mtime_ns) of files already checked by this process
+
+
+def _file_key(path: str) -> tuple:
+    st = os.stat(path)
+    return (os.path.abspath(path), st.st_size, st.st_mtime_ns)
+
+
+def check_parquet(pq, path: str, columns: Sequence[str]) -> None:
+    """The file's footer reads and it has `columns`; ValueError naming the file otherwise."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"LeRobot data file {path!r} is missing: {_FIX}")
+    key = _file_key(path)
+    if key in _CHECKED:
+        return
+    try:
+        names = pq.read_schema(path).names
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: the parquet file does not read ({_short(e)}): {_FIX}") from None
+    missing = [c for c in columns if c not in names]
+    if missing:
+        raise KeyError(f"{path} lacks the columns {missing} (it has {names}): the dataset is incomplete or "
+                       f"its meta/info.json describes another layout")
+    _CHECKED.add(key)
+
+
+def check_mp4(path: str) -> None:
+    """Walk the top-level ISO-BMFF boxes (ftyp, moov, mdat, ...): each must fit in the file, and a
+    moov box must be there. A truncated copy fails here, before any frame is decoded (PyAV would
+    fail mid-training, or open it and decode nothing)."""
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"LeRobot video {path!r} is missing: re-download or re-encode the dataset's videos")
+    key = _file_key(path)
+    if key in _CHECKED:
+        return
+    size, pos, boxes = os.path.getsize(path), 0, []
+    problem = None
+    with open(path, "rb") as f:
+        while pos < size:
+            f.seek(pos)
+            head = f.read(16)
+            if len(head) < 8:
+                problem = f"{size - pos} stray bytes at offset {pos}"
+                break
+            n, kind = int.from_bytes(head[:4], "big"), head[4:8]
+            if n == 1:
+                n = int.from_bytes(head[8:16], "big") if len(head) == 16 else 0
+            elif n == 0:
+                n = size - pos
+            if n < 8 or pos + n > size:
+                problem = f"box {kind!r} at offset {pos} declares {n} bytes, the file ends after {size - pos}"
+                break
+            boxes.append(kind)
+            pos += n
+    if problem is None and b"moov" not in boxes:
+        problem = f"no moov box (boxes {[b.decode('latin-1') for b in boxes]})"
+    if problem is not None:
+        raise ValueError(f"{path}: truncated or corrupt mp4 ({problem}): re-download or re-encode the video")
+    _CHECKED.add(key)
 
 
 def lerobot_spec(features: dict, fields: Optional[dict] = None, name: str = "lerobot",
@@ -78,7 +172,7 @@ def lerobot_spec(features: dict, fields: Optional[dict] = None, name: str = "ler
     unknown = sorted(set(fields) - set(SPEC_FIELDS))
     if unknown:
         raise KeyError(f"LeRobot spec fields {unknown} are unknown; use {list(SPEC_FIELDS)}")
-    cams = [k for k, v in features.items() if v.get("dtype") == "video"]
+    cams = [k for k, v in features.items() if v.get("dtype") in CAMERA_DTYPES]
     listing = f"{where} has features {sorted(features)} (cameras {cams})"
     fix = ("declare it: config.data.lerobot = dict(image='observation.images.<camera>', "
            "wrist=..., state='observation.state', action='action', action_mode='absolute')")
@@ -100,9 +194,9 @@ def lerobot_spec(features: dict, fields: Optional[dict] = None, name: str = "ler
             raise KeyError(f"the spec's {role}={col!r} is not a column of the dataset: {listing}; "
                            f"name one of those")
         dtype = features[col].get("dtype")
-        if role in ("image", "wrist") and dtype != "video":
-            raise ValueError(f"the spec's {role}={col!r} is a {dtype!r} feature, not a video; this reader "
-                             f"reads cameras stored as video (LeRobot's default, use_videos=True)")
+        if role in ("image", "wrist") and dtype not in CAMERA_DTYPES:
+            raise ValueError(f"the spec's {role}={col!r} is a {dtype!r} feature, not a camera; this reader "
+                             f"reads cameras stored as video or image features")
         if role in ("state", "action") and (dtype in ("video", "image", "string") or
                                             len(features[col].get("shape", ())) != 1):
             raise ValueError(f"the spec's {role}={col!r} is {features[col]}, not a vector column")
@@ -163,11 +257,38 @@ class LeRobotSource:
         self.tasks = self._tasks()
         self._files: "OrderedDict[str, dict]" = OrderedDict()
         self._lock = threading.Lock()  # the sampler reads the next block on a background thread
+        self.check_files()
         self.dataset_hash = self._hash()
 
     @property
     def cameras_all(self) -> List[str]:
-        return [k for k, v in self.features.items() if v.get("dtype") == "video"]
+        return [k for k, v in self.features.items() if v.get("dtype") in CAMERA_DTYPES]
+
+    def is_video(self, camera: str) -> bool:
+        return self.features[camera].get("dtype") == "video"
+
+    def check_files(self) -> None:
+        """Every data file and every video of the spec's cameras is there and whole (see the module
+        docstring); cheap: parquet footers and mp4 box headers, no frame decoded."""
+        cols = ["episode_index", "frame_index", "timestamp", "task_index"] + [
+            c for c in (self.spec.action_key, self.spec.state_key) if c] + [
+            c for c in self.cameras if not self.is_video(c)]
+        seen = set()
+        for ep in self.episodes:
+            path = self.data_file(ep)
+            if path not in seen:
+                seen.add(path)
+                check_parquet(self._pq, path, cols)
+            for cam in self.cameras:
+                if self.is_video(cam):
+                    vpath = self.video_file(ep, cam)[0]
+                    if vpath not in seen:
+                        seen.add(vpath)
+                        if not os.path.isfile(vpath):
+                            raise FileNotFoundError(
+                                f"{self.root}: episode {ep['episode_index']}'s video of {cam} is missing "
+                                f"({vpath}); re-download or re-encode the dataset's videos")
+                        check_mp4(vpath)
 
     # -- metadata -------------------------------------------------------------------------------
     def _episodes(self) -> List[dict]:
@@ -181,8 +302,11 @@ class LeRobotSource:
             raise FileNotFoundError(f"LeRobot v3.0 dataset {self.root} has no meta/episodes/**/*.parquet")
         rows = []
         for path in files:
-            cols = [c for c in self._pq.read_schema(path).names if not c.startswith("stats/")]
-            rows += self._pq.read_table(path, columns=cols).to_pylist()  # not LeRobot's per-episode stats
+            try:
+                cols = [c for c in self._pq.read_schema(path).names if not c.startswith("stats/")]
+            except (OSError, ValueError) as e:
+                raise ValueError(f"{path}: the episodes parquet file does not read ({_short(e)}): {_FIX}") from None
+            rows += _read_parquet(self._pq, path, cols, "episodes file").to_pylist()  # not LeRobot's stats
         return sorted(rows, key=lambda e: int(e["episode_index"]))
 
     def _tasks(self) -> Dict[int, str]:
@@ -192,7 +316,7 @@ class LeRobotSource:
         path = os.path.join(self.root, "meta", "tasks.parquet")
         if not os.path.isfile(path):
             raise FileNotFoundError(f"LeRobot v3.0 dataset {self.root} has no meta/tasks.parquet")
-        table = self._pq.read_table(path)
+        table = _read_parquet(self._pq, path, None, "tasks file")
         names = [c for c in table.column_names if c != "task_index"]  # the pandas index: the task
         text = table.column("task" if "task" in names else names[0]).to_pylist()
         return {int(i): str(t) for i, t in zip(table.column("task_index").to_pylist(), text)}
@@ -237,7 +361,7 @@ class LeRobotSource:
             raise FileNotFoundError(f"LeRobot dataset {self.root} lacks its data file {path!r}")
         vec = [c for c in (self.spec.action_key, self.spec.state_key) if c]
         cols = ["episode_index", "frame_index", "timestamp", "task_index"] + vec
-        table = self._pq.read_table(path, columns=cols)
+        table = _read_parquet(self._pq, path, cols, "data file")
         n = table.num_rows
         rows = {c: table.column(c).to_numpy() for c in cols[:4]}
         rows.update({c: _vectors(table, c, n) for c in vec})
@@ -283,7 +407,11 @@ class LeRobotSource:
             raise FileNotFoundError(f"{self.root}: episode {e}'s video of {camera} is missing ({path}); "
                                     f"re-download or re-encode the dataset's videos")
         query = start + np.asarray(timestamps, np.float64)
-        times, frames, ended = decode_segment(path, float(query.min()), float(query.max()))
+        try:
+            times, frames, ended = decode_segment(path, float(query.min()), float(query.max()))
+        except Exception as err:  # PyAV's errors (av.InvalidDataError, ...) for a damaged file
+            raise ValueError(f"{path}: episode {e}'s video of {camera} does not decode ({_short(err)}): "
+                             f"re-download or re-encode the video") from None
         if not frames:
             raise ValueError(f"{self.root}: episode {e} frame 0: no frame of {camera} decodes from {path} "
                              f"at {query.min():.4f}..{query.max():.4f} s")
@@ -312,8 +440,42 @@ class LeRobotSource:
         out["task"] = [self.tasks[int(i)] for i in out["task_index"]]
         if decode:
             for cam in self.cameras:
-                out[cam] = self.video(episode_id, cam, out["timestamp"])
+                out[cam] = (self.video(episode_id, cam, out["timestamp"]) if self.is_video(cam)
+                            else self.images(episode_id, cam, out["frame_index"]))
         return out
+
+    def images(self, episode_id: int, camera: str, frame_index: np.ndarray) -> np.ndarray:
+        """An image feature's frames (PNG / JPEG bytes in the parquet rows) at one episode's
+        frame_index values: "T H W 3" uint8."""
+        import io
+
+        from PIL import Image
+
+        ep = self.episodes[episode_id]
+        e, path = ep["episode_index"], self.data_file(ep)
+        table = _read_parquet(self._pq, path, ["episode_index", "frame_index", camera], "data file")
+        sel = np.flatnonzero(table.column("episode_index").to_numpy() == e)
+        by_frame = dict(zip(table.column("frame_index").to_numpy()[sel].tolist(), sel.tolist()))
+        cells = table.column(camera).combine_chunks()
+        out = []
+        for fi in np.asarray(frame_index).tolist():
+            cell = cells[by_frame[fi]].as_py() if fi in by_frame else None
+            data = cell.get("bytes") if isinstance(cell, dict) else cell
+            if not data:
+                raise ValueError(f"{path}: episode {e} frame {fi}: {camera} holds no image bytes (path "
+                                 f"{cell.get('path') if isinstance(cell, dict) else None!r}); LeRobot embeds "
+                                 f"images in the parquet: re-save the dataset with its images embedded")
+            try:
+                with Image.open(io.BytesIO(data)) as im:
+                    out.append(np.asarray(im.convert("RGB")))
+            except Exception as err:  # PIL raises many types for a damaged image
+                raise ValueError(f"{path}: episode {e} frame {fi}: the {camera} image does not decode "
+                                 f"({_short(err)}): {_FIX}") from None
+        x = np.stack(out)
+        want = self.image_shape(camera == self.spec.wrist_key and camera != self.spec.image_key)
+        if x.shape[1:] != want:
+            raise ValueError(f"{self.root}: episode {e}: {camera} images are {x.shape[1:]}, info.json says {want}")
+        return x
 
     # -- loader interface -----------------------------------------------------------------------
     def _raw(self, d: dict) -> dict:

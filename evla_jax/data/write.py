@@ -19,6 +19,7 @@ leaves nothing at the destination, and the next writer of that name removes what
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 from typing import Optional
@@ -131,6 +132,18 @@ def check_episode(steps: dict, image_size: int, wrist: bool, joint_dim: int = 7,
     return out
 
 
+def is_written_here(folder: str) -> bool:
+    """A dataset version folder this writer wrote: its marker, or (written before the marker) its
+    dataset_info.json with the description EpisodeWriter gives by default."""
+    if atomic.has_marker(folder):
+        return True
+    try:
+        with open(os.path.join(folder, "dataset_info.json")) as f:
+            return "(evla_jax)" in json.load(f).get("description", "")
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
 class EpisodeWriter:
     """Streams episodes into data_dir/name/version; finalized atomically on close()/__exit__.
 
@@ -168,6 +181,8 @@ class EpisodeWriter:
                 f"{self.final_path} exists already: choose another name/version, or pass "
                 f"overwrite=True to replace it when this writer closes"
             )
+        # overwrite replaces only a dataset this writer wrote: said now, before any episode is run
+        atomic.check_replace(self.final_path, True, is_written_here, what="dataset", flag="data_dir/name/version")
         os.makedirs(self.data_dir, exist_ok=True)
         # a killed writer's folder is removed here: the rerun starts clean (evla_jax/atomic.py)
         atomic.remove_stale(os.path.join(self.data_dir, name), tag=f"-{self.version}")
@@ -234,17 +249,15 @@ class EpisodeWriter:
         self._closed = True
         parent = os.path.dirname(self.final_path)
         os.makedirs(parent, exist_ok=True)
-        trash = None
-        if os.path.exists(self.final_path):
-            if not self.overwrite:
-                self.abort()
-                raise FileExistsError(f"{self.final_path} appeared while writing; nothing replaced")
-            trash = f"{self._tmp_root}.old"
-            os.rename(self.final_path, trash)
-        os.rename(self._tmp_path, self.final_path)
-        shutil.rmtree(self._tmp_root, ignore_errors=True)
-        if trash:
-            shutil.rmtree(trash, ignore_errors=True)
+        if os.path.exists(self.final_path) and not self.overwrite:
+            self.abort()
+            raise FileExistsError(f"{self.final_path} appeared while writing; nothing replaced")
+        atomic.write_marker(self._tmp_path, "evla_jax.data.write")  # what a later overwrite may replace
+        try:
+            atomic.swap_in(self._tmp_path, self.final_path, is_written_here, what="dataset",
+                           flag="data_dir/name/version")
+        finally:
+            shutil.rmtree(self._tmp_root, ignore_errors=True)
         return self.final_path
 
     def abort(self) -> None:

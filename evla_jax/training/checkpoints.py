@@ -11,6 +11,12 @@ Each step folder holds:
   data/                the data stream position, so a resumed run continues the same stream
   example_batch/       the shapes of one model input, to shape-check a restored model
 
+A step whose files were damaged after it was written (a truncated copy, a full disk) is skipped by
+`restore()` with the default step: it restores the newest step that reads, says in one line on
+stderr which step was skipped and why, and (for the run that owns the folder) renames the damaged
+one to `<step>.unreadable-<time>` (kept, never deleted, and no longer a step, so training can save
+that step again). Its error messages hold the first line of Orbax's error, not its TensorStore spec.
+
 Restoring takes the abstract state WITH target shardings, so a checkpoint written on 8 devices
 restores onto 1 (or another mesh). Missing or corrupt checkpoints raise `CheckpointError`.
 
@@ -25,6 +31,8 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sys
+import time
 from typing import Any
 
 import jax
@@ -43,7 +51,9 @@ class Checkpointer:
         """cleanup_partial: remove what a killed run's unfinished saves left (Orbax's temporary
         step folders, our JSON temporaries). Only for the run that owns the folder (training):
         a reader (eval, export) must not, or it would delete a live run's save in flight."""
+        _quiet_closed_loop_callbacks()  # before any read: a failed one prints them while it fails
         self.directory = os.path.abspath(directory)
+        self._owner = cleanup_partial  # the run that writes here may move a damaged step aside
         if cleanup_partial:
             _remove_stale_json_tmp(self.directory)
             _remove_partial_steps(self.directory)
@@ -83,8 +93,47 @@ class Checkpointer:
         self.manager.close()
 
     def restore(self, abstract_state: Any, step: int | None = None) -> dict:
-        """Restore every item; `abstract_state` is a pytree of ShapeDtypeStructs with .sharding."""
-        step = self._resolve(step)
+        """Restore every item; `abstract_state` is a pytree of ShapeDtypeStructs with .sharding.
+        step None: the newest step that reads (a damaged newer one is skipped, see the docstring)."""
+        return self._newest_readable(lambda s: self._restore_step(abstract_state, s), step)
+
+    def _newest_readable(self, fn, step):
+        if step is not None:
+            return fn(self._resolve(step))
+        steps = sorted(self.all_steps(), reverse=True)
+        if not steps:
+            self._resolve(None)  # raises: no checkpoint
+        skipped = []
+        for i, s in enumerate(steps):
+            try:
+                out = fn(s)
+            except CheckpointError as e:
+                if i == len(steps) - 1:
+                    if skipped:
+                        raise CheckpointError(f"no checkpoint in {self.directory} can be restored: steps "
+                                              f"{steps} are all unreadable (step {s}: {e.__cause__ or e})") from e
+                    raise
+                skipped.append((s, e))
+                continue
+            for bad, e in skipped:
+                self._set_aside(bad, s, e)
+            return out
+
+    def _set_aside(self, bad: int, used: int, e: Exception) -> None:
+        why = short_error(e.__cause__ or e)
+        moved = ""
+        if self._owner:
+            dest = os.path.join(self.directory, f"{bad}.unreadable-{time.strftime('%Y%m%d-%H%M%S')}")
+            try:
+                os.rename(os.path.join(self.directory, str(bad)), dest)
+                self.manager.reload()
+                moved = f"; it was moved to {dest} (delete it once you no longer need it)"
+            except OSError:
+                pass
+        print(f"checkpoint step {bad} in {self.directory} is unreadable ({why}): skipped, using step "
+              f"{used}, the newest complete one{moved}", file=sys.stderr, flush=True)
+
+    def _restore_step(self, abstract_state: Any, step: int) -> dict:
         args = ocp.args.Composite(
             state=ocp.args.StandardRestore(abstract_state),
             config=ocp.args.JsonRestore(),
@@ -95,23 +144,28 @@ class Checkpointer:
         try:
             out = self.manager.restore(step, args=args)
         except Exception as e:  # orbax raises many types for truncated/corrupt files
+            _quiet_closed_loop_callbacks()
             raise CheckpointError(
-                f"checkpoint step {step} in {self.directory} could not be restored ({type(e).__name__}: "
-                f"{e}). It may be corrupt or written by an incompatible model config; delete that step "
-                f"folder to fall back to the previous one") from e
+                f"checkpoint step {step} in {self.directory} could not be restored ({short_error(e)}). It "
+                f"may be corrupt or written by an incompatible model config; move that step folder away "
+                f"to fall back to the previous one") from e
         return {k: out[k] for k in ITEMS}
 
     def restore_metadata(self, step: int | None = None) -> dict:
-        """The JSON items only (config, statistics, data position), without the arrays."""
-        step = self._resolve(step)
+        """The JSON items only (config, statistics, data position), without the arrays
+        (step None: of the newest step whose JSON items read)."""
+        return self._newest_readable(self._metadata_step, step)
+
+    def _metadata_step(self, step: int) -> dict:
         args = ocp.args.Composite(config=ocp.args.JsonRestore(),
                                   dataset_statistics=ocp.args.JsonRestore(),
                                   data=ocp.args.JsonRestore(), example_batch=ocp.args.JsonRestore())
         try:
             out = self.manager.restore(step, args=args)
         except Exception as e:
+            _quiet_closed_loop_callbacks()
             raise CheckpointError(f"checkpoint metadata of step {step} in {self.directory} is "
-                                  f"unreadable ({type(e).__name__}: {e})") from e
+                                  f"unreadable ({short_error(e)})") from e
         return {k: out[k] for k in ("config", "dataset_statistics", "data", "example_batch")}
 
     def _resolve(self, step):
@@ -125,6 +179,31 @@ class Checkpointer:
         if step not in steps:
             raise CheckpointError(f"no step {step} in {self.directory}; steps there: {sorted(steps)}")
         return step
+
+
+def _quiet_closed_loop_callbacks() -> None:
+    """After a failed Orbax read, TensorStore's pending callbacks call into the asyncio loop Orbax
+    has closed; each prints a "RuntimeError: Event loop is closed" traceback as an unraisable
+    exception (hundreds of lines after the one-line error). Drop exactly those (idempotent)."""
+    old = sys.unraisablehook
+    if getattr(old, "_evla_quiet", False):
+        return
+
+    def hook(u):
+        if isinstance(u.exc_value, RuntimeError) and str(u.exc_value) == "Event loop is closed":
+            return
+        old(u)
+
+    hook._evla_quiet = True
+    sys.unraisablehook = hook
+
+
+def short_error(e: BaseException, limit: int = 200) -> str:
+    """`Type: first line` of an error, at most `limit` characters (Orbax's messages carry whole
+    TensorStore specs)."""
+    text = next((ln.strip() for ln in str(e).splitlines() if ln.strip()), "")
+    text = text if len(text) <= limit else text[:limit].rstrip() + " ..."
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
 
 
 def abstract_with_shardings(tree: Any, shardings: Any) -> Any:
@@ -315,10 +394,13 @@ def restore_policy(directory: str, step: int | None = None, *, sharding=None):
         try:
             restored = ckpt.manager.restore(step, args=args)["state"]
         except Exception as e:  # orbax raises many types for truncated/corrupt files
+            _quiet_closed_loop_callbacks()
+            older = [s for s in ckpt.all_steps() if s < step]
+            fix = (f"pass --step={max(older)} (the previous checkpoint) or move the step folder away" if older
+                   else "train it again")
             raise CheckpointError(
                 f"the weights of checkpoint step {step} in {ckpt.directory} could not be restored "
-                f"({type(e).__name__}: {e}); the step may be corrupt: delete its folder to fall back "
-                f"to the previous one") from e
+                f"({short_error(e)}); the step may be corrupt or truncated: {fix}") from e
     finally:
         ckpt.close()
     unfilled = [p for p, x in jax.tree_util.tree_flatten_with_path(restored)[0] if not isinstance(x, jax.Array)]

@@ -33,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from evla_jax import atomic
 from evla_jax.weights.hf_config import load_model_config, model_config_to_dict
 from evla_jax.weights.safetensors_io import write_json_atomic
 
@@ -151,18 +152,30 @@ def write_params(params_dir: str, params: dict, group_bytes: int = GROUP_BYTES) 
     return index
 
 
+def is_imported(folder: str) -> bool:
+    """A folder save_imported wrote (its manifest and model config): what --overwrite may replace."""
+    return os.path.isfile(os.path.join(folder, MANIFEST)) and os.path.isfile(os.path.join(folder, MODEL_CONFIG))
+
+
+def check_out(out_dir: str, overwrite: bool) -> None:
+    """Before any work: --out is new, or (--overwrite) an imported checkpoint or an empty folder."""
+    try:
+        atomic.check_replace(out_dir, overwrite, is_imported, what="imported checkpoint")
+    except FileExistsError as e:
+        raise ImportedCheckpointError(str(e)) from None
+
+
 def save_imported(out_dir: str, params: dict, model_config, *, dataset_statistics: Optional[dict] = None,
                   tokenizer: Optional[str] = None, hf_extra: Optional[list] = None,
                   unused_writer: Optional[Callable[[str], None]] = None, manifest: Optional[dict] = None,
                   overwrite: bool = False, group_bytes: int = GROUP_BYTES) -> str:
     """Write `params` {path tuple: np.ndarray | jax.Array | Lazy} and the side files; returns out_dir."""
     out_dir = os.path.abspath(out_dir)
-    if os.path.exists(out_dir) and not overwrite:
-        raise ImportedCheckpointError(f"{out_dir} exists; pass --overwrite (overwrite=True) or choose another --out")
+    check_out(out_dir, overwrite)
     parent = os.path.dirname(out_dir)
     os.makedirs(parent, exist_ok=True)
-    tmp = f"{out_dir}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
+    atomic.remove_stale(out_dir)
+    tmp = atomic.tmp_sibling(out_dir)
     os.makedirs(tmp)
     try:
         write_params(os.path.join(tmp, PARAMS), params, group_bytes)
@@ -177,13 +190,7 @@ def save_imported(out_dir: str, params: dict, model_config, *, dataset_statistic
         if unused_writer is not None:
             unused_writer(os.path.join(tmp, UNUSED))
         write_json_atomic(os.path.join(tmp, MANIFEST), manifest or {})
-        if os.path.exists(out_dir):
-            old = f"{out_dir}.old-{os.getpid()}"
-            os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out_dir)
+        atomic.swap_in(tmp, out_dir, is_imported, what="imported checkpoint")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return out_dir

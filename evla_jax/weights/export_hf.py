@@ -29,6 +29,7 @@ import ml_dtypes
 import numpy as np
 from flax import nnx
 
+from evla_jax import atomic
 from evla_jax.actions.tokenizer import model_file
 from evla_jax.weights import mapping
 from evla_jax.weights.hf_config import hf_config_from_model_config, timm_kwargs
@@ -148,10 +149,10 @@ def export_hf(out_dir: str, state, cfg, *, dataset_statistics: Optional[dict] = 
     main += carried
 
     out_dir = os.path.abspath(out_dir)
-    if os.path.exists(out_dir) and not overwrite:
-        raise ExportError(f"{out_dir} exists; pass overwrite=True (--overwrite)")
-    tmp = f"{out_dir}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
+    atomic.check_replace(out_dir, overwrite, atomic.has_marker, what="Hugging Face export")
+    os.makedirs(os.path.dirname(out_dir), exist_ok=True)
+    atomic.remove_stale(out_dir)
+    tmp = atomic.tmp_sibling(out_dir)
     os.makedirs(tmp)
     try:
         if hf_extra_dir and os.path.isdir(hf_extra_dir):
@@ -170,13 +171,8 @@ def export_hf(out_dir: str, state, cfg, *, dataset_statistics: Optional[dict] = 
             write_json_atomic(os.path.join(tmp, "dataset_statistics.json"), dataset_statistics)
         if tokenizer:
             shutil.copyfile(tokenizer, os.path.join(tmp, "tokenizer.model"))
-        if os.path.exists(out_dir):
-            old = f"{out_dir}.old-{os.getpid()}"
-            os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out_dir)
+        atomic.write_marker(tmp, "evla_jax.weights.export_hf")  # what --overwrite may replace
+        atomic.swap_in(tmp, out_dir, atomic.has_marker, what="Hugging Face export")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     summary = dict(out=out_dir, files=files, tensors=len(main) + sum(map(len, comps.values())),
@@ -237,6 +233,7 @@ def main(argv=None) -> int:
     ap.add_argument("--dtype", default="bfloat16", choices=sorted(_NP))
     ap.add_argument("--overwrite", action="store_true")
     a = ap.parse_args(argv)
+    atomic.check_replace(a.out, a.overwrite, atomic.has_marker, what="Hugging Face export")  # before reading
     if a.ckpt:
         export_checkpoint(a.ckpt, a.out, dtype=a.dtype, overwrite=a.overwrite)
     else:
@@ -245,4 +242,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from evla_jax import cli
+
+    cli.run(main, "evla_jax.weights.export_hf")

@@ -167,9 +167,10 @@ def test_missing_video(copy, version):
     root = copy(version)
     vids = sorted(os.path.join(d, f) for d, _, fs in os.walk(os.path.join(root, "videos")) for f in fs
                   if "front" in d)
-    os.remove(vids[-1])  # v3.0: the one shared file; v2.1: episode 1's
-    with pytest.raises(FileNotFoundError, match=r"episode 1's video of observation.images.front is missing"):
-        LeRobotSource(root).episode(1, chunk=2)
+    os.remove(vids[-1])  # v3.0: the one shared file (episodes 0 and 1); v2.1: episode 1's
+    first = 1 if version == "v21" else 0
+    with pytest.raises(FileNotFoundError, match=rf"episode {first}'s video of observation.images.front is missing"):
+        LeRobotSource(root)  # said when the source opens, before statistics or training
 
 
 def test_unknown_codebase_version(copy):
