@@ -54,6 +54,8 @@ _RENDER = flags.DEFINE_integer("render_size", 0, "Camera image size (0: the poli
 _LAYOUT = flags.DEFINE_enum("serving_layout", "auto", ["auto", "fused", "int8", "int4", "fp8", "as_trained"],
                             "The policy's serving layout (auto: what export.py serves, evla_jax/serving.py).")
 _MAX_STEPS = flags.DEFINE_integer("max_steps", 0, "Cap every task's episode length (0: the task's).", lower_bound=0)
+_BLIND = flags.DEFINE_bool("blind", False, "Also run the blind control: the same episodes with every camera image "
+                           "taken from another layout of the same task (cells '<ensembler> (blind)').")
 _VIDEOS = flags.DEFINE_integer("videos", 2, "Sample episodes per cell saved as gifs (first task).", lower_bound=0)
 _OUT = flags.DEFINE_string("out", None, "Folder for run folders (default: <the checkpoint's run folder>/eval, else <workdir>/eval).")
 _NAME = flags.DEFINE_string("name", None, "Run folder name (default eval_<time>).")
@@ -149,13 +151,18 @@ def main(argv):
     suites = list(rollout.GENERALIZATION) if suites == "generalization" else suites.split(",")
     ens = parse_ensemblers(_ENS.value or ALL)
     cells = sweep.make_cells(ens, _floats(_THR.value) or None)
-    result = sweep.run_sweep(
-        policy, suites, cells, episodes_per_task=_EPISODES.value or ev.get("episodes_per_task", 10),
+    run = lambda p, videos: sweep.run_sweep(  # noqa: E731
+        p, suites, cells, episodes_per_task=_EPISODES.value or ev.get("episodes_per_task", 10),
         num_envs=_NUM_ENVS.value or ev.get("num_envs", 32), seeds=seeds,
         backend=_BACKEND.value if _BACKEND.value != "auto" else ev.get("backend", "auto"),
-        max_steps=_MAX_STEPS.value or None, videos=_VIDEOS.value, render_size=_RENDER.value or None,
+        max_steps=_MAX_STEPS.value or None, videos=videos, render_size=_RENDER.value or None,
         tasks=[t for t in _TASKS.value.split(",") if t] or (
             trained_tasks(run_cfg) if all(rollout.resolve_suite(x) == "real" for x in suites) else None))
+    result = run(policy, _VIDEOS.value)
+    if _BLIND.value:  # the same episodes, each image from another layout of the same task
+        from evla_jax.evaluation import mark_blind
+
+        result.records.extend(mark_blind(run(P.BlindPolicy(policy), 0).records))
     result.meta.update(checkpoint=os.path.abspath(ckpt) if ckpt and _POLICY.value == "vla" else None,
                        command=" ".join(sys.argv))
     run_dir = report.write_report(out, result, _NAME.value)

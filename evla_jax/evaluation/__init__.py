@@ -43,10 +43,7 @@ def evaluate(policy, suite: str = "in_distribution", ensembler="adahorizon", epi
     result = run(policy, videos)
     seeing = list(result.records)
     if blind:
-        b = run(BlindPolicy(policy), 0)
-        for r in b.records:
-            r["cell"], r["blind"] = f"{r['cell']} (blind)", True
-        result.records.extend(b.records)
+        result.records.extend(mark_blind(run(BlindPolicy(policy), 0).records))
     run_dir = report.write_report(out_dir, result) if out_dir else None
 
     def rates(records):
@@ -61,6 +58,14 @@ def evaluate(policy, suite: str = "in_distribution", ensembler="adahorizon", epi
         btable, brate, bci = rates([r for r in result.records if r.get("blind")])
         out["blind"] = {"success_rate": brate, "ci95": bci, "per_cell": btable}
     return out
+
+
+def mark_blind(records: list[dict]) -> list[dict]:
+    """The blind control's records (a sweep of policy.BlindPolicy), labelled: cell "<cell> (blind)"
+    and "blind": True, so that reports show them beside the seeing cells of the same episodes."""
+    for r in records:
+        r["cell"], r["blind"] = f"{r['cell']} (blind)", True
+    return records
 
 
 def load_policy(*args, **kw):

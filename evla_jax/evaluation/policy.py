@@ -107,6 +107,7 @@ class BlindPolicy(_HostCall):
             setattr(self, k, getattr(self.inner, k))
         self.name = f"{self.inner.name}+blind"
         self.cache_key = ("blind", self.inner.cache_key)
+        self.statistics = getattr(self.inner, "statistics", None)
 
     def bind(self, instructions):
         self.inner.bind(instructions)

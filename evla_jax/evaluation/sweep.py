@@ -22,6 +22,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from evla_jax.actions import registry
 from evla_jax.actions.ensemblers import NAMES, ensembler_from_config, get_ensembler
 from evla_jax.evaluation import control, rollout
 from evla_jax.sim import tasks as sim_tasks
@@ -55,7 +56,9 @@ def make_cells(ensemblers: Sequence, thresholds: Sequence[float] | None = None) 
             name = opts.pop("name", None)
         if name not in NAMES:
             raise ValueError(f"unknown ensembler {name!r}; choose from {', '.join(NAMES)}")
-        get_ensembler(name, **opts)  # validates the options now, not mid-sweep
+        # validates the options now, not mid-sweep (an ensembler that reads the dataset statistics
+        # gets them from the policy in run_sweep; placeholders here)
+        get_ensembler(name, **registry.resolve_options(name, opts, -np.ones(7), np.ones(7)))
         opts = tuple(sorted(opts.items()))
         if name == "adahorizon" and thresholds:
             if any(k == "threshold" for k, _ in opts):
@@ -78,8 +81,10 @@ class SweepResult:
     meta: dict
 
 
-def _groups(cells: Sequence[Cell], per_cell: int, ens_cache: dict):
-    """One Group per run of consecutive cells that share an ensembler configuration."""
+def _groups(cells: Sequence[Cell], per_cell: int, ens_cache: dict, stats=None):
+    """One Group per run of consecutive cells that share an ensembler configuration. `stats`
+    (q01, q99) of the policy's actions fill in the options of ensemblers that judge the heads in
+    normalized units (actions.registry.resolve_options)."""
     groups, rows = [], []
     i = 0
     while i < len(cells):
@@ -88,7 +93,10 @@ def _groups(cells: Sequence[Cell], per_cell: int, ens_cache: dict):
             j += 1
         key = (cells[i].ensembler, cells[i].options)
         if key not in ens_cache:
-            ens_cache[key] = ensembler_from_config({"name": key[0], **dict(key[1])})
+            opts = dict(key[1])
+            if registry.entry(key[0]).needs_stats:
+                opts = registry.resolve_options(key[0], opts, *(stats or (None, None)))
+            ens_cache[key] = ensembler_from_config({"name": key[0], **opts})
         thr = None
         if cells[i].threshold is not None:
             thr = tuple(float(c.threshold) for c in cells[i:j] for _ in range(per_cell))
@@ -132,13 +140,15 @@ def run_sweep(policy, suites: Sequence[str], cells: Sequence[Cell], episodes_per
     ens_cache: dict = {}
     instructions = [t.instruction for _, _, ts in suite_tasks for t in ts]
     policy.bind(instructions)
+    st = getattr(policy, "statistics", None)  # a VLA's dataset statistics (test policies have none)
+    stats = (np.asarray(st.action.q01), np.asarray(st.action.q99)) if st is not None else None
     task_id = 0
     for suite_name, sim_suite, ts in suite_tasks:
         names = [t.name for t in sim_tasks.suite(sim_suite)]
         for ti, task in enumerate(ts):
             index = names.index(task.name)
             for si, seed in enumerate(seeds):
-                groups, rows = _groups(cells, per_cell, ens_cache)
+                groups, rows = _groups(cells, per_cell, ens_cache, stats)
                 ok = {c.label: 0 for c in cells}
                 for r in range(rounds):
                     ep = np.concatenate([np.arange(r * per_cell, (r + 1) * per_cell)] * len(cells))  # cell-major, as rows
