@@ -121,12 +121,21 @@ def _stats(x: np.ndarray) -> dict:
             "q50": q(0.5), "q90": q(0.9), "q99": q(0.99)}
 
 
+def _ours(folder: str) -> bool:
+    """A LeRobot export this module wrote: its marker, or (exports from before the marker) its spec file."""
+    from evla_jax import atomic
+
+    return atomic.has_marker(folder) or os.path.isfile(os.path.join(folder, SPEC_FILE))
+
+
 def export(rlds: str, out: str, name: Optional[str] = None, fps: int = 10, vcodec: str = "libsvtav1",
            overwrite: bool = False, robot_type: str = "evla_arm") -> str:
     """Write the RLDS dataset at `rlds` as a LeRobotDataset at `out` (atomically); returns `out`."""
+    from evla_jax import atomic
+
     out = os.path.abspath(out)
-    if os.path.exists(out) and not overwrite:
-        raise FileExistsError(f"{out} exists: pass --overwrite to replace it, or choose another --out")
+    # --overwrite replaces only a LeRobot export this module wrote (its marker), never a user's folder
+    atomic.check_replace(out, overwrite, _ours, what="LeRobot export")
     ds, obs_features, has_wrist = open_rlds(rlds, name)
     spec = ds.spec
     cams = {"observation.images.image": "image"}
@@ -141,13 +150,8 @@ def export(rlds: str, out: str, name: Optional[str] = None, fps: int = 10, vcode
     os.makedirs(os.path.join(tmp, "meta"))
     try:
         _write(ds, tmp, spec, cams, vectors, fps, vcodec, robot_type)
-        if os.path.exists(out):
-            old = tmp + ".old"
-            os.rename(out, old)
-            os.rename(tmp, out)
-            shutil.rmtree(old)
-        else:
-            os.rename(tmp, out)
+        atomic.write_marker(tmp, __name__)
+        atomic.swap_in(tmp, out, _ours, what="LeRobot export")
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

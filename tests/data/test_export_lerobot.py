@@ -93,3 +93,20 @@ def test_lerobots_reader_read_our_export(tmp_path):
         np.testing.assert_array_equal(np.float32(row["observation.state"]), fake.episodes[e]["state"][t])
         assert row["task"] == fake.episodes[e]["instruction"]
         assert abs(row["observation.images.image"]["mean"][0] - fake.episodes[e]["codes"][t]) < 4.0
+
+
+def test_overwrite_replaces_only_an_earlier_export(fake_sim, tmp_path):
+    """--overwrite onto a user's folder is refused with its files intact; an earlier export of this
+    module is replaced whole (issue 45)."""
+    user = tmp_path / "mine"
+    user.mkdir()
+    (user / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="LeRobot export"):
+        export_lerobot.export(fake_sim.path, str(user), overwrite=True)
+    assert (user / "notes.txt").read_text() == "keep me" and os.listdir(user) == ["notes.txt"]
+    out = str(tmp_path / "out")
+    export_lerobot.export(fake_sim.path, out)
+    stray = os.path.join(out, "stale.txt")
+    open(stray, "w").close()
+    export_lerobot.export(fake_sim.path, out, overwrite=True)
+    assert not os.path.exists(stray) and os.path.isfile(os.path.join(out, "meta", "info.json"))
