@@ -38,6 +38,7 @@ def stage_render(a, rec, budget):
     import numpy as np
 
     import render_mjxray
+    import render_prev  # the renderer as of cfd5be6, frozen: the side-by-side baseline (issue 41)
     from evla_jax.sim import kinematics, layout, model as sim_model, render, tasks
     from mujoco import mjx
 
@@ -54,8 +55,9 @@ def stage_render(a, rec, budget):
         d.qpos[:] = np.asarray(lay.qpos0)
         d.mocap_pos[0] = np.asarray(layout.mover_pos(lay, 1.0))
         mujoco.mj_forward(m, d)
-        states.append((jnp.asarray(d.geom_xpos, jnp.float32), jnp.asarray(d.geom_xmat.reshape(-1, 3, 3), jnp.float32),
-                       lay.appearance, jnp.asarray(d.qpos[list(info.arm_qadr)], jnp.float32)))
+        states.append(jax.device_put((jnp.asarray(d.geom_xpos, jnp.float32),
+                                      jnp.asarray(d.geom_xmat.reshape(-1, 3, 3), jnp.float32), lay.appearance,
+                                      jnp.asarray(d.qpos[list(info.arm_qadr)], jnp.float32)), cpu))
     qpos1 = np.array(layout.sample_layout(jax.random.key(101), tasks.get_task(names[1])).qpos0)
     with jax.default_device(cpu):
         mx = mjx.put_model(m)
@@ -77,23 +79,36 @@ def stage_render(a, rec, budget):
                                                                                     *kinematics.fk(q), s, s))
                 wr_old = jax.jit(lambda gx, gm, look, q, s=size: render_mjxray.render_wrist(mx, gx, gm, look,
                                                                                            *kinematics.fk(q), s, s))
-                diffs = {"third_person": [], "wrist": []}
+                prev = jax.jit(lambda gx, gm, look, s=size: render_prev.render(None, gx, gm, look, s, s))
+                wr_prev = jax.jit(lambda gx, gm, look, q, s=size: render_prev.render_wrist(None, gx, gm, look,
+                                                                                         *kinematics.fk(q), s, s))
+                diffs = {}
                 for gx, gm, look, q in states:
-                    for kind, (fn, fo, args) in {"third_person": (new, old, (gx, gm, look)),
-                                                 "wrist": (wr_new, wr_old, (gx, gm, look, q))}.items():
+                    for kind, (fn, fo, fp, args) in {"third_person": (new, old, prev, (gx, gm, look)),
+                                                     "wrist": (wr_new, wr_old, wr_prev, (gx, gm, look, q))}.items():
                         x = np.asarray(fn(*args)).astype(int)
-                        y = np.asarray(fo(*args)).astype(int)
-                        diffs[kind].append((np.abs(x - y).mean(), (np.abs(x - y).max(-1) > 30).mean()))
-                gx, gm, look, q = states[1]
-                t_new = _cpu_times(lambda: jax.block_until_ready(new(gx, gm, look)), 5)
-                # the old renderer is timed whatever the budget says: it is the number this stage is for
-                t_old = _cpu_times(lambda: jax.block_until_ready(old(gx, gm, look)), 2, rounds=3)
+                        for base, f in (("old", fo), ("prev", fp)):
+                            y = np.asarray(f(*args)).astype(int)
+                            diffs.setdefault((base, kind), []).append((np.abs(x - y).mean(),
+                                                                       (np.abs(x - y).max(-1) > 30).mean()))
                 row = dict(stage="render", what="image_ms_side_by_side", image_size=size, cores=1,
-                           new_ms_wall=t_new[0], new_ms_cpu=t_new[1], old_ms_wall=t_old[0], old_ms_cpu=t_old[1],
-                           physics_control_step_ms_cpu=phys_c, new_over_physics=t_new[1] / phys_c)
-                for kind, v in diffs.items():
-                    row[f"old_vs_new_{kind}_mean_abs_0_255"] = float(np.mean([x[0] for x in v]))
-                    row[f"old_vs_new_{kind}_frac_pixels_over_30"] = float(np.mean([x[1] for x in v]))
+                           physics_control_step_ms_cpu=phys_c)
+                for i, (gx, gm, look, q) in enumerate(states):  # every state, interleaved: same load for both
+                    for name, f, reps, rounds in (("new", new, 5, 5), ("prev", prev, 5, 5), ("old", old, 2, 3)):
+                        if name == "old" and i:
+                            continue  # the mjx.ray renderer: one state (it is slow)
+                        w, c = _cpu_times(lambda: jax.block_until_ready(f(gx, gm, look)), reps, rounds=rounds)
+                        row.setdefault(f"{name}_ms_cpu_by_state", []).append(round(c, 4))
+                        row.setdefault(f"{name}_ms_wall_by_state", []).append(round(w, 4))
+                for name in ("new", "prev", "old"):
+                    row[f"{name}_ms_cpu"] = float(np.median(row[f"{name}_ms_cpu_by_state"]))
+                    row[f"{name}_ms_wall"] = float(np.median(row[f"{name}_ms_wall_by_state"]))
+                row["new_over_physics"] = row["new_ms_cpu"] / phys_c
+                row["prev_over_physics"] = row["prev_ms_cpu"] / phys_c
+                row["new_over_prev"] = row["new_ms_cpu"] / row["prev_ms_cpu"]
+                for (base, kind), v in diffs.items():
+                    row[f"{base}_vs_new_{kind}_mean_abs_0_255"] = float(np.mean([x[0] for x in v]))
+                    row[f"{base}_vs_new_{kind}_frac_pixels_over_30"] = float(np.mean([x[1] for x in v]))
                 rec.add(row)
         finally:
             pin(set(range(os.cpu_count() or 1)))

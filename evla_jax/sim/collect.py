@@ -1,5 +1,8 @@
-"""Collect scripted-expert demonstrations into an RLDS dataset (LIBERO's layout), on MuJoCo C;
-`collect(...)` hands them to any sink with add_episode (data.memory.MemoryDataset keeps them in RAM).
+"""Collect scripted-expert demonstrations into an RLDS dataset (LIBERO's layout), on MuJoCo C
+(`collect`) or on MJX (`collect_mjx`, accelerators: ONE compiled program for every task, batches
+mixing tasks, the TaskSpec an argument); both hand episodes to any sink with add_episode
+(data.memory.MemoryDataset keeps them in RAM); `run_batch_mjx(..., device_arrays=True)` keeps a
+batch's frames on the device.
 
   python -m evla_jax.sim.collect --suite=real --episodes=100 --out=DIR [--image_size=224]
       [--tasks=pick_block_away,open_drawer] [--num_envs=16] [--wrist] [--action_mode=delta]
@@ -239,6 +242,121 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
               "rounds": rounds, "seconds": round(time.monotonic() - t0, 1), "compile_s": round(compile_s, 1),
               "steps": steps}
     return report
+
+
+# ---------------------------------------------------------------- the MJX path (accelerators)
+
+MJX_STEPS = 130  # the longest episode of any task (evaluation.rollout.MAX_STEPS): one program for all
+
+
+def _mjx_collector(cfg, steps: int):
+    """ONE jitted expert rollout for every task and mix of tasks at (N, cfg): the TaskSpec [N] is an
+    argument. Returns device arrays over `steps`: image [T,N,H,W,3] (cfg.render), state / joint_state,
+    stored action (delta, LIBERO gripper), alive [T,N] (the step is part of its episode), success [N]."""
+    from evla_jax.sim import env as mjx_env
+
+    key = (cfg, int(steps))
+    if key not in _MJX_COLLECTORS:
+        def _collect_program(k_reset, k_exp, spec):
+            state, obs = mjx_env.reset(k_reset, spec, cfg)
+            es = mjx_env.expert_init(k_exp, state)
+
+            def body(carry, _):
+                state, es, obs = carry
+                a, es = mjx_env.expert_act(es, state)
+                alive = ~state.done
+                stored = a.at[:, 6].set(1.0 - 2.0 * a[:, 6])  # LIBERO's raw gripper (to_libero_gripper)
+                rec = {"state": obs["proprio"], "joint_state": obs["joint_state"], "action": stored, "alive": alive}
+                if cfg.render:
+                    rec["image"] = obs["image"]
+                state, obs, _, _ = mjx_env.step(state, a, None, cfg)
+                return (state, es, obs), rec
+
+            (state, _, _), rec = jax.lax.scan(body, (state, es, obs), None, length=steps)
+            return rec, state.success
+
+        _MJX_COLLECTORS[key] = jax.jit(_collect_program)
+    return _MJX_COLLECTORS[key]
+
+
+_MJX_COLLECTORS: dict = {}
+
+
+def run_batch_mjx(tasks, key, image_size: int = 64, render: bool = True, device_arrays: bool = False):
+    """One batch of expert episodes on MJX, env i running tasks[i] (a batch may mix tasks and
+    suites: one compiled program). Returns (success [N] numpy, record): the record's arrays are
+    over [T, N] (T = MJX_STEPS), `alive` marks each episode's steps; device arrays when
+    device_arrays (training from device-resident data), else numpy."""
+    from evla_jax import jax_cache
+    from evla_jax.sim import env as mjx_env
+
+    jax_cache.enable()
+    n = len(tasks)
+    spec = sim_tasks.stack_specs(list(tasks))
+    steps = max(MJX_STEPS, max(t.max_steps for t in tasks))
+    cfg = mjx_env.EnvConfig(image_size=image_size, render=render)
+    k_reset, k_exp = jax.random.split(key)
+    rec, succ = _mjx_collector(cfg, steps)(jax.random.split(k_reset, n), jax.random.split(k_exp, n), spec)
+    if device_arrays:
+        return np.asarray(succ), rec
+    return np.asarray(succ), jax.device_get(rec)
+
+
+def episodes_of(tasks, success, rec) -> list:
+    """The successful episodes of a run_batch_mjx record (numpy), as collect's sinks take them."""
+    out = []
+    alive = np.asarray(rec["alive"])
+    for i, task in enumerate(tasks):
+        if not success[i]:
+            continue
+        T = int(alive[:, i].sum())
+        ep = {k: np.asarray(v[:T, i]) for k, v in rec.items() if k != "alive"}
+        last = np.arange(T) == T - 1
+        ep.update(reward=last.astype(np.float32), discount=np.ones(T, np.float32), is_first=np.arange(T) == 0,
+                  is_last=last, is_terminal=last, language_instruction=task.instruction)
+        out.append(ep)
+    return out
+
+
+def collect_mjx(tasks, episodes: int, sink=None, *, image_size: int = 64, num_envs: int = 1024, seed: int = 0,
+                budget_s: float | None = None, log=None) -> dict:
+    """collect() on MJX (accelerators): batches of num_envs envs cycling over `tasks` (every batch
+    mixes them; one compiled program), until every task had `episodes` attempts or the budget is
+    spent (checked between batches; the first always runs). Successful episodes go to
+    sink.add_episode. Batch b runs on key fold_in(key(seed), b). Returns collect()'s report."""
+    if episodes < 1 or num_envs < 1:
+        raise ValueError(f"episodes={episodes}, num_envs={num_envs}: both must be >= 1")
+    tasks = tuple(tasks)
+    t0 = time.monotonic()
+    per = {t.name if sum(u.name == t.name for u in tasks) == 1 else f"{t.suite}/{t.name}": [0, 0] for t in tasks}
+    names = list(per)
+    need = episodes * len(tasks)
+    b, done, steps, last = 0, 0, 0, 0.0
+    while done < need:
+        if b and budget_s is not None and time.monotonic() - t0 + last > budget_s:
+            break
+        tb = time.monotonic()
+        idx = [(done + i) % len(tasks) for i in range(min(num_envs, need - done))]
+        idx += [idx[i % len(idx)] for i in range(num_envs - len(idx))]  # pad: one program per num_envs
+        batch = [tasks[i] for i in idx]
+        take = min(num_envs, need - done)
+        succ, rec = run_batch_mjx(batch, jax.random.fold_in(jax.random.key(seed), b), image_size,
+                                  render=sink is not None)
+        for i in range(take):
+            per[names[idx[i]]][0] += int(succ[i])
+            per[names[idx[i]]][1] += 1
+        if sink is not None:
+            for ep in episodes_of(batch[:take], succ[:take], {k: v[:, :take] for k, v in rec.items()}):
+                sink.add_episode(ep)
+                steps += len(ep["action"])
+        done += take
+        b += 1
+        last = time.monotonic() - tb
+        if log:
+            log(f"collect_mjx: batch {b} ({take} episodes) in {last:.1f}s, {int(succ[:take].sum())} succeeded")
+    return {"tasks": {k: {"success": s, "episodes": e, "rate": s / max(e, 1)} for k, (s, e) in per.items() if e},
+            "rounds": done // max(len(tasks), 1), "seconds": round(time.monotonic() - t0, 1), "compile_s": 0.0,
+            "steps": steps, "batches": b, "backend": "mjx"}
 
 
 def main(argv=None):

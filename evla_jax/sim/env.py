@@ -20,7 +20,9 @@ API (everything the evaluator needs; `cfg` is static, hashable; `task` is data):
   The scripted expert: es = env.expert_init(keys, state, task); action, es = env.expert_act(es, state, task).
   The CPU twin with the same task logic and observations: evla_jax.sim.cpu_env.CpuEnv.
 
-Physics: 25 substeps of 4 ms per control step (MJX); actions become joint targets through the
+Physics: 25 substeps of 4 ms per control step (MJX; cfg.physics may change the solver iterations,
+the substeps and the contact pairs, for benchmarks/gpu_sim_profile.py to measure each cut against the
+expert's success and MuJoCo C); actions become joint targets through the
 jittable damped-least-squares IK of kinematics.py. Rendering: render.py (analytic ray casting).
 On XLA CPU a vmapped mjx.step can hang with jax 0.10 at batch >= 128: see sim/xla_cpu.py.
 This file knows nothing of models or datasets.
@@ -46,10 +48,17 @@ class EnvConfig:
     render: bool = True
     absolute: bool = False
     render_chunk: int = 256  # envs rendered at once (ray casting holds [pixels, geoms] per env)
+    # physics cuts to measure (benchmarks/gpu_sim_profile.py): ((name, value), ...) of
+    # "iterations", "ls_iterations" (solver), "substeps" (per 0.1 s control step: timestep 0.1 / n),
+    # "contact" ("all" | "no_distractors": the distractors' geoms leave the contype/conaffinity pairs)
+    physics: tuple = ()
 
     def __post_init__(self):
         if self.render and not 8 <= self.image_size <= 512:
             raise ValueError(f"image_size={self.image_size}: use 8..512 (224 for the 7B model)")
+        bad = {k for k, _ in self.physics} - set(PHYSICS_OPTIONS)
+        if bad:
+            raise ValueError(f"physics options {sorted(bad)}: use {PHYSICS_OPTIONS}")
 
 
 @jax.tree_util.register_dataclass
@@ -67,14 +76,47 @@ class EnvState:
     task: sim_tasks.TaskSpec
 
 
+PHYSICS_OPTIONS = ("iterations", "ls_iterations", "substeps", "contact")
+
+
 @functools.lru_cache(maxsize=None)
-def mjx_model() -> mjx.Model:
+def physics_model(physics: tuple = ()):
+    """(MjModel, substeps per control step) of the scene with `physics` options applied (a copy)."""
+    import copy
+
+    m = sim_model.load_model()
+    opts = dict(physics)
+    substeps = sim_model.scene_info().substeps
+    if not opts:
+        return m, substeps
+    m = copy.copy(m)
+    if "iterations" in opts:
+        m.opt.iterations = int(opts["iterations"])
+    if "ls_iterations" in opts:
+        m.opt.ls_iterations = int(opts["ls_iterations"])
+    if "substeps" in opts:
+        substeps = int(opts["substeps"])
+        if substeps < 1:
+            raise ValueError(f"substeps={substeps}: need >= 1")
+        m.opt.timestep = 1.0 / sim_model.CONTROL_HZ / substeps
+    contact = opts.get("contact", "all")
+    if contact == "no_distractors":  # 30 of the 54 candidate pairs (fingers / objects x distractors)
+        for b in sim_model.DISTRACTORS:
+            for g in range(m.body_geomadr[m.body(b).id], m.body_geomadr[m.body(b).id] + m.body_geomnum[m.body(b).id]):
+                m.geom_contype[g] = m.geom_conaffinity[g] = 0
+    elif contact != "all":
+        raise ValueError(f"contact={contact!r}: use 'all' or 'no_distractors'")
+    return m, substeps
+
+
+@functools.lru_cache(maxsize=None)
+def mjx_model(physics: tuple = ()) -> mjx.Model:
     with jax.ensure_compile_time_eval():  # first use may be inside a trace: build concrete arrays
-        return mjx.put_model(sim_model.load_model())
+        return mjx.put_model(physics_model(physics)[0])
 
 
 def _images(data: mjx.Data, layout: sim_layout.Layout, cfg: EnvConfig):
-    mx = mjx_model()
+    mx = mjx_model(cfg.physics)
     qpos = data.qpos
     obs = {}
     if cfg.render:
@@ -102,7 +144,7 @@ def _observe(data: mjx.Data, layout: sim_layout.Layout, cfg: EnvConfig):
 
 def reset_one(key, task, cfg: EnvConfig):
     """One env from its key and its (unbatched) TaskSpec or Task."""
-    mx = mjx_model()
+    mx = mjx_model(cfg.physics)
     task = sim_tasks.spec(task)
     layout = sim_layout.sample_layout(key, task)
     data = mjx.make_data(mx)
@@ -113,7 +155,7 @@ def reset_one(key, task, cfg: EnvConfig):
 
 
 def step_one(state: EnvState, action, cfg: EnvConfig):
-    mx = mjx_model()
+    mx = mjx_model(cfg.physics)
     task = state.task
     q_new, ctrl = kinematics.controller(state.q_cmd, action, absolute=cfg.absolute)
     layout = state.layout
@@ -122,7 +164,7 @@ def step_one(state: EnvState, action, cfg: EnvConfig):
         d = d.replace(mocap_pos=d.mocap_pos.at[0].set(sim_layout.mover_pos(layout, d.time)))
         return mjx.step(mx, d), None
 
-    data, _ = jax.lax.scan(substep, state.data.replace(ctrl=ctrl), None, length=sim_model.scene_info().substeps)
+    data, _ = jax.lax.scan(substep, state.data.replace(ctrl=ctrl), None, length=physics_model(cfg.physics)[1])
     success = state.success | sim_tasks.success(task, layout.start_xy, data.qpos)
     t = state.t + 1
     done = state.done | success | (t >= task.max_steps)

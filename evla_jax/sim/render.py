@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -264,36 +265,42 @@ def trace(geom_xpos, geom_xmat, cam_pos, cam_mat, dirs, fovy_deg: float, aspect:
     return jnp.where(hit, dist, -1.0), gid, jnp.stack(w, -1)
 
 
-def _normals(geoms: SceneGeoms, g, gtype, s, pl, R):
+def _normals(geoms: SceneGeoms, g, gtype, s, inv_s, pl, R):
     """World-frame outward unit normals (3 x [P]) at local points pl (3 x [P]) of geoms g [P] of types
-    gtype [P], sizes s (3 x [P]), frames R (R[i][j]: [P])."""
-    unit = lambda v: [c / (jnp.sqrt(sum(x * x for x in v)) + 1e-9) for c in v]  # noqa: E731
+    gtype [P], sizes s and their inverses inv_s (3 x [P]), frames R (R[i][j]: [P]). Only the types the
+    scene has are computed; a sphere is a capsule of half-length 0 (one formula for both)."""
+    is_ = lambda k: gtype == int(k)  # noqa: E731
     zero, one = jnp.zeros_like(pl[0]), jnp.ones_like(pl[0])
-    sphere = unit(pl)
-    cap = unit([pl[0], pl[1], pl[2] - jnp.clip(pl[2], -s[1], s[1])])
-    r = [jnp.abs(pl[i]) / jnp.maximum(s[i], 1e-6) for i in range(3)]
-    ax0, ax1 = (r[0] >= r[1]) & (r[0] >= r[2]), r[1] >= r[2]
-    box = [jnp.where(ax0, jnp.sign(pl[0]), zero), jnp.where(~ax0 & ax1, jnp.sign(pl[1]), zero),
-           jnp.where(~ax0 & ~ax1, jnp.sign(pl[2]), zero)]
-    side = unit([pl[0], pl[1], zero])
-    on_cap = jnp.abs(pl[2]) / jnp.maximum(s[1], 1e-6) > jnp.sqrt(pl[0] ** 2 + pl[1] ** 2) / jnp.maximum(s[0], 1e-6)
-    cyl = [jnp.where(on_cap, zero, side[0]), jnp.where(on_cap, zero, side[1]), jnp.where(on_cap, jnp.sign(pl[2]), zero)]
-    mesh = [zero, zero, one]
-    for k, gi in enumerate(geoms.mesh):  # the face the point lies on: the largest n.x - d
-        h = geoms.hull[k]
-        top, nf = None, None
-        for f in range(h.shape[0]):  # unrolled running max: elementwise, no gather
-            sd = sum(float(h[f, i]) * pl[i] for i in range(3)) - float(h[f, 3])
+    h = jnp.where(is_(_T.mjGEOM_CAPSULE), s[1], 0.0)
+    rnd = [pl[0], pl[1], pl[2] - jnp.clip(pl[2], -h, h)]
+    k = jax.lax.rsqrt(sum(x * x for x in rnd) + 1e-18)
+    nl = [c * k for c in rnd]  # spheres, capsules (and whatever type is left)
+    if len(geoms.box):
+        r = [jnp.abs(pl[i]) * inv_s[i] for i in range(3)]
+        ax0, ax1 = (r[0] >= r[1]) & (r[0] >= r[2]), r[1] >= r[2]
+        box = [jnp.where(ax0, jnp.sign(pl[0]), zero), jnp.where(~ax0 & ax1, jnp.sign(pl[1]), zero),
+               jnp.where(~ax0 & ~ax1, jnp.sign(pl[2]), zero)]
+        nl = [jnp.where(is_(_T.mjGEOM_BOX), b, n) for b, n in zip(box, nl)]
+    if len(geoms.cylinder):
+        kk = jax.lax.rsqrt(pl[0] * pl[0] + pl[1] * pl[1] + 1e-18)
+        on_cap = jnp.abs(pl[2]) * inv_s[1] > jnp.sqrt(pl[0] ** 2 + pl[1] ** 2) * inv_s[0]
+        cyl = [jnp.where(on_cap, zero, pl[0] * kk), jnp.where(on_cap, zero, pl[1] * kk),
+               jnp.where(on_cap, jnp.sign(pl[2]), zero)]
+        nl = [jnp.where(is_(_T.mjGEOM_CYLINDER), c, n) for c, n in zip(cyl, nl)]
+    for m, gi in enumerate(geoms.mesh):  # the face the point lies on: the largest n.x - d (its index)
+        hl = geoms.hull[m]
+        top, best = None, None
+        for f in range(hl.shape[0]):  # unrolled running max: elementwise, no gather until the end
+            sd = sum(float(hl[f, i]) * pl[i] for i in range(3)) - float(hl[f, 3])
             if top is None:
-                top, nf = sd, [jnp.full_like(sd, float(h[f, i])) for i in range(3)]
+                top, best = sd, jnp.zeros(sd.shape, jnp.int32)
             else:
                 up = sd > top
-                top, nf = jnp.maximum(top, sd), [jnp.where(up, float(h[f, i]), nf[i]) for i in range(3)]
-        mesh = [jnp.where(g == gi, nf[i], mesh[i]) for i in range(3)]
-    T = lambda k: gtype == int(k)  # noqa: E731
-    nl = [jnp.where(T(_T.mjGEOM_PLANE), z, jnp.where(T(_T.mjGEOM_CAPSULE), c, jnp.where(
-        T(_T.mjGEOM_BOX), b, jnp.where(T(_T.mjGEOM_CYLINDER), cy, jnp.where(T(_T.mjGEOM_MESH), me, sp)))))
-        for z, c, b, cy, me, sp in zip([zero, zero, one], cap, box, cyl, mesh, sphere)]
+                top, best = jnp.maximum(top, sd), jnp.where(up, f, best)
+        nf = jnp.take(jnp.asarray(hl[:, :3]), best, axis=0, mode="clip")
+        nl = [jnp.where(g == gi, nf[:, i], nl[i]) for i in range(3)]
+    plane = is_(_T.mjGEOM_PLANE)
+    nl = [jnp.where(plane, z, n) for z, n in zip((zero, zero, one), nl)]
     return [sum(R[i][j] * nl[j] for j in range(3)) for i in range(3)]
 
 
@@ -302,9 +309,11 @@ def shade(geom_xpos, geom_xmat, look: sim_layout.Appearance, cam_pos, dist, gid,
     geoms = scene_geoms()
     hit = gid >= 0
     g = jnp.maximum(gid, 0)
-    # one gather from one table (XLA CPU is slow at many small gathers): rgb 3, pos 3, frame 9, size 3, type 1
+    # one gather from one table (XLA CPU is slow at many small gathers):
+    # rgb 3, pos 3, frame 9, size 3, 1 / size 3, type 1
+    inv = 1.0 / np.maximum(geoms.size, 1e-6)
     table = jnp.concatenate([look.geom_rgb, geom_xpos, geom_xmat.reshape(-1, 9), jnp.asarray(geoms.size),
-                             jnp.asarray(geoms.gtype, jnp.float32)[:, None]], 1)
+                             jnp.asarray(inv, jnp.float32), jnp.asarray(geoms.gtype, jnp.float32)[:, None]], 1)
     v = jnp.take(table, g, axis=0, mode="clip")
     rgb = v[:, 0:3]
     if not flat:
@@ -314,7 +323,8 @@ def shade(geom_xpos, geom_xmat, look: sim_layout.Appearance, cam_pos, dist, gid,
         R = [[v[:, 6 + 3 * i + j] for j in range(3)] for i in range(3)]
         rel = [p[j] - x[j] for j in range(3)]
         pl = [sum(R[j][i] * rel[j] for j in range(3)) for i in range(3)]
-        n = _normals(geoms, g, jnp.round(v[:, 18]).astype(jnp.int32), [v[:, 15 + i] for i in range(3)], pl, R)
+        n = _normals(geoms, g, jnp.round(v[:, 21]).astype(jnp.int32), [v[:, 15 + i] for i in range(3)],
+                     [v[:, 18 + i] for i in range(3)], pl, R)
         away = sum(n[i] * w[i] for i in range(3)) > 0  # seen from behind (inside a geom): flip
         lam = jnp.maximum(0.0, jnp.where(away, -1.0, 1.0) * sum(n[i] * look.light_dir[i] for i in range(3)))
         rgb = rgb * (look.ambient + look.light * lam)[:, None]

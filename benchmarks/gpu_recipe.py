@@ -1,0 +1,187 @@
+"""The `:gpu` recipe end to end in one process, every stage under its own budget (issue 41):
+
+  collect  the scripted expert on MJX (sim.collect.collect_mjx: batches of --collect_envs envs
+           mixing every task of the suite, ONE compiled program) into memory
+  train    configs/sim.py:<variant> on those episodes (data.source=memory; the trainer's loader:
+           see the note in the report on device-resident batches), stopped by --train_s
+  eval     >= --eval_episodes episodes on MJX through the ONE rollout program
+           (evaluation.rollout.run_batch_mjx): one batch mixing every task (task ids per env),
+           episode keys as the evaluator's (rollout.episode_keys)
+  flops    the train step's steps/s (median after warm-up), its matmul FLOPs
+           (benchmarks/train_step.forward_flops, 3F per step) and the fraction of the bf16 peak
+
+  python benchmarks/gpu_recipe.py --platform gpu --out $OUT/recipe.json           # the GPU run (<= 9 min)
+  python benchmarks/gpu_recipe.py --quick --out /tmp/recipe.json                  # CPU rehearsal (< 3 min):
+      the debug model, two tasks, MuJoCo C collection and evaluation (MJX compiles for minutes on XLA CPU)
+
+The summary JSON is rewritten after every stage; the last lines printed are a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--platform", choices=["cpu", "gpu"], default=None)
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--out", required=True)
+    p.add_argument("--work", default="/tmp/evla_gpu_recipe")
+    p.add_argument("--variant", default=None, help="configs/sim.py variant (gpu; quick: debug)")
+    p.add_argument("--tasks", default="", help="task names of the suite (default: all)")
+    p.add_argument("--backend", choices=["mjx", "cpu"], default=None, help="collect + eval (gpu: mjx)")
+    p.add_argument("--collect_s", type=float, default=None)
+    p.add_argument("--collect_envs", type=int, default=None)
+    p.add_argument("--collect_episodes", type=int, default=None, help="attempts per task")
+    p.add_argument("--train_s", type=float, default=None)
+    p.add_argument("--train_steps", type=int, default=None)
+    p.add_argument("--eval_episodes", type=int, default=None, help="episodes in the one eval batch")
+    p.add_argument("--eval_s", type=float, default=None)
+    p.add_argument("--seed", type=int, default=7)
+    a = p.parse_args(argv)
+    q = a.quick
+    d = lambda v, quick, full: v if v is not None else (quick if q else full)  # noqa: E731
+    a.variant = d(a.variant, "debug", "gpu")
+    a.tasks = a.tasks or ("pick_block_away,open_drawer" if q else "")
+    a.collect_s, a.collect_envs = d(a.collect_s, 60, 110), d(a.collect_envs, 4, 1024)
+    a.collect_episodes = d(a.collect_episodes, 2, 200)
+    a.train_s, a.train_steps = d(a.train_s, 40, 200), d(a.train_steps, 4, 6000)
+    a.eval_episodes, a.eval_s = d(a.eval_episodes, 4, 600), d(a.eval_s, 40, 150)
+    return a
+
+
+def main(argv=None):
+    a = parse_args(argv)
+    for mod in ("tensorflow", "tensorflow_datasets"):  # absent on the GPU image: fail here alike
+        sys.modules[mod] = None
+    import jax
+    import numpy as np
+
+    from gpu_sim_pipeline import BudgetStop, log, write_json
+    from evla_jax import jax_cache
+
+    platform = a.platform or ("gpu" if jax.default_backend() == "gpu" else "cpu")
+    backend = a.backend or ("mjx" if platform == "gpu" else "cpu")
+    cache = jax_cache.enable()
+    from configs.sim import get_config
+    from evla_jax.actions.ensemblers import get_ensembler
+    from evla_jax.data.memory import MemoryDataset
+    from evla_jax.evaluation import control, policy as eval_policy, report, rollout
+    from evla_jax.sim import collect, tasks as sim_tasks
+    from evla_jax.training import pipeline, trainer
+
+    os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+    dev = jax.devices()[0]
+    s = {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__, "backend": backend,
+         "command": " ".join(["benchmarks/gpu_recipe.py"] + sys.argv[1:]), "cache_dir": cache,
+         "date": time.strftime("%Y-%m-%d %H:%M:%S"), "stages": {}}
+    t_all = time.monotonic()
+    config = get_config(a.variant)
+    config.workdir = os.path.join(a.work, "run")
+    config.data.source, config.eval.enabled, config.seed = "memory", False, a.seed
+    config.collect.val_episodes, config.train.eval_every = 0, 0  # no held-out collection inside training
+    mcfg = trainer.model_config_from(config)
+    suite = config.collect.suite
+    tasks = [t for t in sim_tasks.suite(suite) if not a.tasks or t.name in a.tasks.split(",")]
+    name = pipeline._dataset_names(config)[0][0]
+    ds = MemoryDataset(name, image_size=mcfg.image_size, wrist=bool(config.collect.get("wrist", False)))
+    counter = jax_cache.CompileCounter().start()
+
+    def finish(stage, t0, **info):
+        s["stages"][stage] = dict(wall_s=round(time.monotonic() - t0, 1), compiles=counter.compiles,
+                                  cache_hits=counter.hits, compile_s=round(counter.seconds, 1), **info)
+        counter.events = counter.hits = 0
+        counter.seconds = 0.0
+        s["total_s"] = round(time.monotonic() - t_all, 1)
+        write_json(a.out, s)
+        log(f"stage {stage}: {s['stages'][stage]}"[:600])
+
+    # ---- collect
+    t0 = time.monotonic()
+    if backend == "mjx":
+        rep = collect.collect_mjx(tasks, a.collect_episodes, ds, image_size=mcfg.image_size, num_envs=a.collect_envs,
+                                  seed=a.seed, budget_s=a.collect_s, log=log)
+    else:
+        rep = collect.collect(tasks, a.collect_episodes, ds, image_size=mcfg.image_size, num_envs=a.collect_envs,
+                              seed=a.seed, order="round", budget_s=a.collect_s, progress=False)
+    finish("collect", t0, episodes=ds.num_episodes, frames=ds.num_steps, per_task=rep["tasks"],
+           batches=rep.get("batches"), budget_s=a.collect_s)
+    if ds.num_episodes == 0:
+        raise SystemExit("no successful expert episode: nothing to train on")
+    # ---- train
+    t0 = time.monotonic()
+    shutil.rmtree(config.workdir, ignore_errors=True)
+    steps = a.train_steps
+    config.train.steps = config.optim.total_steps = config.train.save_every = steps
+    config.optim.warmup_steps = min(int(config.optim.warmup_steps), steps // 10)
+    config.train.log_every = min(25, steps)
+    config.data.shuffle_buffer = max(int(config.data.shuffle_buffer), ds.num_steps)
+    with BudgetStop(a.train_s - 5) as stop:
+        out = pipeline.train_from_config(config, log=log, memory={ds.name: ds}, progress=False)
+    hist = out["train"]["history"]
+    bs = int(config.train.batch_size)
+    rates = [h["samples_per_s"] for h in hist if "samples_per_s" in h]
+    sps = float(np.median(rates[1:] or rates or [0.0])) / bs
+    losses = [h["loss"] for h in hist if "loss" in h] or [None]
+    finish("train", t0, steps_done=int(out["train"]["state"].step), steps_planned=steps, budget_stop=stop.sent > 0,
+           batch_size=bs, steps_per_s=round(sps, 2), model=mcfg.name, loss_first=losses[0], loss_last=losses[-1],
+           budget_s=a.train_s)
+    # ---- flops
+    t0 = time.monotonic()
+    try:
+        import train_step as TS
+
+        f = TS.forward_flops(mcfg, bs)
+        tf = 3 * f * sps
+        finish("flops", t0, forward_tflop=f / 1e12, train_tflops_per_s=tf / 1e12,
+               frac_bf16_datasheet=tf / TS.PEAK_DATASHEET, frac_bf16_measured=tf / TS.PEAK_MEASURED,
+               note="3F per step (forward + both backward matmuls); peaks of an H100 (train_step.py)")
+    except Exception as e:  # the figure is optional; the evaluation still runs
+        finish("flops", t0, error=f"{type(e).__name__}: {e}"[:300])
+    # ---- eval: one batch mixing every task, through the one program
+    t0 = time.monotonic()
+    policy = eval_policy.load_policy(config.workdir)
+    policy.bind([t.instruction for t in tasks])
+    n = a.eval_episodes
+    idx = np.arange(n) % len(tasks)
+    ep = np.arange(n) // len(tasks)
+    names = [t.name for t in sim_tasks.suite(suite)]
+    keys = jax.numpy.concatenate([rollout.episode_keys(a.seed, suite, names.index(tasks[i].name), [e])
+                                  for i, e in zip(idx, ep)])
+    groups = [control.Group(get_ensembler("ar"), n)]
+    mix = [tasks[i] for i in idx]
+    if backend == "mjx":
+        res = rollout.run_batch_mjx(policy, groups, mix, idx, keys, render_size=policy.image_size or 64)
+        rate = {t.name: float(res.success[idx == i].mean()) for i, t in enumerate(tasks)}
+        k = int(res.success.sum())
+    else:  # MuJoCo C runs one task per batch
+        rate, k = {}, 0
+        for i, t in enumerate(tasks):
+            m = idx == i
+            g = [control.Group(get_ensembler("ar"), int(m.sum()))]
+            r = rollout.run_batch_cpu(policy, g, t, i, keys[m], render_size=policy.image_size or 64)
+            rate[t.name], k = float(r.success.mean()), k + int(r.success.sum())
+    finish("eval", t0, episodes=n, successes=k, success_rate=k / n, ci95=report.wilson(k, n), per_task=rate,
+           program_compiles=counter.compiles_of("_rollout_program"), budget_s=a.eval_s)
+    counter.stop()
+    print("\n========== gpu_recipe ==========")
+    print(f"device {s['device']}  backend {backend}  total {s['total_s']} s  cache {cache}")
+    for k_, r in s["stages"].items():
+        keep = {x: r[x] for x in ("episodes", "frames", "steps_done", "steps_per_s", "frac_bf16_datasheet",
+                                  "success_rate", "ci95", "compiles", "cache_hits", "error") if x in r}
+        print(f"{k_:8s} {r['wall_s']:7.1f}s  {json.dumps(keep)}")
+    print(f"written: {a.out}")
+
+
+if __name__ == "__main__":
+    main()
