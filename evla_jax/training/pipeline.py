@@ -345,9 +345,13 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
     first if config.collect asks) or "memory" (episodes in RAM: `memory` = {dataset name:
     data.memory.MemoryDataset}, else config.collect's expert episodes collected now). Both feed
     the same loader, statistics and PolicyTransform; only the episode storage differs."""
+    from evla_jax import jax_cache
     from evla_jax.actions.tokenizer import check_fits, get_tokenizer
     from evla_jax.training import trainer
 
+    # the persistent XLA cache under the run folder (on accelerators by default; EVLA_JAX_CACHE
+    # decides first): a resumed or repeated run compiles nothing it compiled before
+    jax_cache.enable(config.workdir)
     mcfg = trainer.model_config_from(config)
     tokenizer = get_tokenizer(config.model.get("tokenizer"))
     check_fits(tokenizer, mcfg.first_bin_id, f"model {mcfg.name!r}")
