@@ -15,6 +15,7 @@ import pytest
 
 from evla_jax.data import libero_demos as D
 from evla_jax.evaluation import libero
+from tests.isolated import in_subprocess
 from tests.require import require
 
 NAMES = ["task_a", "task_b"]
@@ -160,6 +161,8 @@ def test_missing_or_wrong_layout_datasets_name_the_fix(tmp_path, fake_libero):
 
 
 def test_generated_episodes_replay_in_the_benchmark(tmp_path, monkeypatch):
+    if in_subprocess(__file__, "test_generated_episodes_replay_in_the_benchmark"):
+        return  # passed in its own process (tests/isolated.py: a GL context here breaks later imports)
     why = libero.available()
     require(why is None, f"LIBERO does not import ({why})")
     res = D.generate("libero_spatial", str(tmp_path), episodes_per_task=2, tasks=[0], resolution=32,

@@ -13,6 +13,7 @@ import pytest
 
 from evla_jax.evaluation import libero
 from evla_jax.evaluation import libero_expert as E
+from tests.isolated import in_subprocess
 from tests.require import require
 
 NO_LIBERO = libero.available()
@@ -151,6 +152,8 @@ def _episode(task, init, monkeypatch):
 
 
 def test_the_expert_puts_the_bowl_on_the_plate(monkeypatch):
+    if in_subprocess(__file__, "test_the_expert_puts_the_bowl_on_the_plate"):
+        return  # passed in its own process (tests/isolated.py: a GL context here breaks later imports)
     ep = _episode(0, 0, monkeypatch)
     assert ep["success"] and ep["failure"] is None, ep
     a = ep["steps"]["action"]
