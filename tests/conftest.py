@@ -30,3 +30,22 @@ _CACHE = os.environ.get("EVLA_TEST_JAX_CACHE", os.path.join("/tmp", "evla_jax_te
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+import pytest  # noqa: E402
+
+_GL_VARS = ("MUJOCO_GL", "PYOPENGL_PLATFORM")
+
+
+@pytest.fixture(autouse=True)
+def _restore_gl_environment():
+    """The headless-GL choice a test makes (evaluation/libero.py check_gl sets MUJOCO_GL and
+    PYOPENGL_PLATFORM in os.environ) stays inside that test: later tests' subprocesses (the OpenGL
+    render parity, LIBERO in its own process) would otherwise inherit it."""
+    before = {k: os.environ.get(k) for k in _GL_VARS}
+    yield
+    for k, v in before.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v

@@ -56,6 +56,13 @@ def available() -> str | None:
 GL_BACKENDS = {"egl": "EGL", "osmesa": "OSMesa"}
 
 
+def has_render_device() -> bool:
+    """An NVIDIA device node or a DRM render node: what a headless EGL context renders on."""
+    import glob
+
+    return bool(glob.glob("/dev/nvidia[0-9]*") or glob.glob("/dev/dri/renderD*"))
+
+
 def check_gl() -> str:
     """Pick (MUJOCO_GL unset) or check the headless OpenGL backend robosuite renders with, before
     robosuite is imported: EGL if libEGL is present, else OSMesa; one-line RuntimeError if neither.
@@ -64,7 +71,10 @@ def check_gl() -> str:
 
     mode = os.environ.get("MUJOCO_GL", "").strip().lower()
     if not mode:
-        mode = next((m for m, lib in GL_BACKENDS.items() if ctypes.util.find_library(lib)), "")
+        # EGL needs a GPU's render device; on a machine without one (a CPU VM with libEGL installed)
+        # its context fails, so OSMesa comes first there
+        order = list(GL_BACKENDS) if has_render_device() else sorted(GL_BACKENDS, key=lambda m: m == "egl")
+        mode = next((m for m in order if ctypes.util.find_library(GL_BACKENDS[m])), "")
         if not mode:
             raise RuntimeError("LIBERO rendering needs EGL or OSMesa and this machine has neither: "
                                "apt-get install libegl1 (then MUJOCO_GL=egl) or libosmesa6 (then MUJOCO_GL=osmesa)")

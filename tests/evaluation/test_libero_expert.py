@@ -96,11 +96,20 @@ def gl_env(monkeypatch):
     return libs
 
 
-def test_check_gl_picks_egl_then_osmesa(gl_env):
+def test_check_gl_picks_egl_then_osmesa(gl_env, monkeypatch):
     gl_env.update({"EGL", "OSMesa"})
+    monkeypatch.setattr(libero, "has_render_device", lambda: True)
     assert libero.check_gl() == "egl" and os.environ["MUJOCO_GL"] == "egl" == os.environ["PYOPENGL_PLATFORM"]
     del os.environ["MUJOCO_GL"], os.environ["PYOPENGL_PLATFORM"]
+    monkeypatch.setattr(libero, "has_render_device", lambda: False)  # a CPU machine: EGL would fail there
+    assert libero.check_gl() == "osmesa" and os.environ["PYOPENGL_PLATFORM"] == "osmesa"
+    del os.environ["MUJOCO_GL"], os.environ["PYOPENGL_PLATFORM"]
+    gl_env.discard("OSMesa")  # only libEGL: it is tried
+    assert libero.check_gl() == "egl"
+    del os.environ["MUJOCO_GL"], os.environ["PYOPENGL_PLATFORM"]
+    gl_env.update({"OSMesa"})
     gl_env.discard("EGL")
+    monkeypatch.setattr(libero, "has_render_device", lambda: True)
     assert libero.check_gl() == "osmesa" and os.environ["PYOPENGL_PLATFORM"] == "osmesa"
 
 
