@@ -129,7 +129,8 @@ def goal_objects(env) -> tuple[str, str]:
     """(object to move, object to put it on) from the task's BDDL goal (On a b)."""
     goal = env.env.parsed_problem["goal_state"]
     if len(goal) != 1 or goal[0][0].lower() != "on":
-        raise NotImplementedError(f"the scripted expert handles one (On a b) goal, this task has {goal}")
+        raise ValueError(f"the scripted expert handles tasks with one (On a b) goal (libero_spatial's), this "
+                         f"task has {goal}: pick a libero_spatial task, or record demonstrations another way")
     return goal[0][1], goal[0][2]
 
 
