@@ -21,6 +21,7 @@ import os
 import re
 import shutil
 import socket
+import tempfile
 import uuid
 from typing import Callable, Optional
 
@@ -127,3 +128,21 @@ def swap_in(tmp: str, final: str, owned: Optional[Callable[[str], bool]] = None,
     else:
         os.rename(tmp, final)
     return final
+
+
+def write_file(path: str, write: Callable[[str], None]) -> str:
+    """One file written atomically: `write(tmp)` fills a temporary file in the same folder (made
+    if missing), which is renamed to `path` when it returns (mode 0644); removed if it raises."""
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+    return path

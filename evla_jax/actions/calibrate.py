@@ -23,8 +23,6 @@ came from) as the file export.py's --ensembler-config takes, so the deployed pol
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from collections.abc import Hashable, Sequence
 
 import numpy as np
@@ -97,17 +95,17 @@ class Calibrator:
                 for t, (a, b) in self.thresholds().items()
             },
         }
-        folder = os.path.dirname(os.path.abspath(path))
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".calib_", suffix=".json")
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(doc, f, indent=2)
-            os.chmod(tmp, 0o644)  # mkstemp creates 0600
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.remove(tmp)
-            raise
+        _write_json(path, doc)
+
+
+def _write_json(path: str, doc: dict) -> None:
+    from evla_jax import atomic
+
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(doc, f, indent=2)
+
+    atomic.write_file(path, write)
 
 
 def calibrated_config(config: dict, pick) -> dict:
@@ -126,17 +124,7 @@ def save_ensembler_config(path: str, config: dict, provenance: dict | None = Non
         raise ValueError(f"ensembler config {config} has no 'name'")
     doc = {"ensembler": {k: (list(v) if isinstance(v, tuple) else v) for k, v in config.items()},
            "calibration": provenance or {}}
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".ens_", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(doc, f, indent=2)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    _write_json(path, doc)
 
 
 def load_ensembler_config(path: str) -> dict:

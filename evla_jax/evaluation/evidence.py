@@ -29,7 +29,6 @@ import dataclasses
 import gzip
 import json
 import os
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 
@@ -306,20 +305,14 @@ def read_records(source: str) -> list[dict]:
 def write_compressed(records: Sequence[dict], path: str) -> str:
     """The log as JSON lines, gzip-compressed, written atomically (a temporary file in the same
     folder, then os.replace); mtime 0, so the same records give the same bytes."""
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".episodes_", suffix=".gz")
-    try:
-        with os.fdopen(fd, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0, filename="") as f:
+    from evla_jax import atomic
+
+    def write(tmp):
+        with open(tmp, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0, filename="") as f:
             for r in records:
                 f.write((json.dumps(r) + "\n").encode())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
+
+    return atomic.write_file(path, write)
 
 
 def _complete_units(data: bytes) -> tuple[dict[str, list[dict]], int]:

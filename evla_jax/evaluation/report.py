@@ -17,11 +17,12 @@ import json
 import math
 import os
 import re
-import tempfile
 import time
 from collections import defaultdict
 
 import numpy as np
+
+from evla_jax import atomic
 
 Z95 = 1.959963984540054
 
@@ -86,19 +87,7 @@ def markdown(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def _atomic(path: str, write):
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
-    return path
+_atomic = atomic.write_file  # a temporary file in the folder, then renamed
 
 
 def write_text(path: str, text: str) -> str:
