@@ -86,3 +86,17 @@ def base_config() -> ml_collections.ConfigDict:
     # disjoint from the training data (config.seed) and from validation (config.seed + 100_000).
     c.eval.seed = ml_collections.FieldReference(None, field_type=int)
     return c
+
+
+def cpu_sized_model(c: ml_collections.ConfigDict) -> None:
+    """The model sized for 2 CPU cores (configs/sim.py:cpu, configs/libero.py:scripted_cpu): the debug
+    towers with a 4-layer decoder of width 128 (~1M parameters), the attention as explicit matmuls
+    (twice as fast on a CPU as the XLA path), two XLA CPU devices of one core each."""
+    c.model.size = "debug"
+    c.model.overrides.llm_width = 128
+    c.model.overrides.llm_depth = 4
+    c.model.overrides.llm_heads = 4
+    c.model.overrides.llm_kv_heads = 4
+    c.model.overrides.llm_mlp_dim = 344
+    c.model.overrides.attention_impl = "matmul"
+    c.train.host_devices = 2

@@ -16,7 +16,7 @@ in the same layout by `python -m evla_jax.data.libero_demos --out=data/libero` (
 :debug is the tiny model on a generated LIBERO-layout dataset (tests).
 """
 
-from configs.common import base_config
+from configs.common import base_config, cpu_sized_model
 
 SUITES = {"spatial": "libero_spatial_no_noops", "object": "libero_object_no_noops",
           "goal": "libero_goal_no_noops", "10": "libero_10_no_noops"}
@@ -58,14 +58,7 @@ def _scratch(c, variant: str):
     else:
         # sim.py:cpu's recipe for 2 CPU cores: the debug towers with a 4-layer 128-wide decoder
         # (~1M parameters) at 56 px, two CPU devices of one core each, matmul attention
-        c.model.size = "debug"
-        c.model.overrides.llm_width = 128
-        c.model.overrides.llm_depth = 4
-        c.model.overrides.llm_heads = 4
-        c.model.overrides.llm_kv_heads = 4
-        c.model.overrides.llm_mlp_dim = 344
-        c.model.overrides.attention_impl = "matmul"
-        c.train.host_devices = 2
+        cpu_sized_model(c)
         c.data.shuffle_buffer = 5000
         c.data.augment = False
         c.optim.lr = 5e-4

@@ -8,7 +8,7 @@
   python train.py --config=configs/sim.py:gpu --config.data.source=memory   # collect into RAM, no TF
 """
 
-from configs.common import base_config
+from configs.common import base_config, cpu_sized_model
 
 # The CPU default's share of the in-distribution suite: every object, every direction, stacking
 # and both drawer tasks (sim/tasks.py names).
@@ -60,12 +60,7 @@ def get_config(variant: str = "cpu"):
         # in-distribution suite (one per object and direction, stacking and both drawer tasks);
         # :gpu trains the whole suite. Augmentation is off: the in-distribution scenes never change
         # their look, and it did not speed learning here (docs/learning.md).
-        c.model.size = "debug"
-        c.model.overrides.llm_width = 128
-        c.model.overrides.llm_depth = 4
-        c.model.overrides.llm_heads = 4
-        c.model.overrides.llm_kv_heads = 4
-        c.model.overrides.llm_mlp_dim = 344
+        cpu_sized_model(c)  # the debug towers, a 4-layer decoder of width 128, matmul attention, 2 devices
         # the decoder's sequence is most of a CPU step's time: the bare prompt (the instruction
         # alone) in the built-in word tokenizer (one id a word of the twin's instructions, bytes for
         # anything else: 13 tokens for the longest instruction where bytes need 57), so 76 text
@@ -79,10 +74,8 @@ def get_config(variant: str = "cpu"):
         c.model.tokenizer = "builtin:words"
         c.model.overrides.max_tokens = 76
         c.model.overrides.vocab_size = 572
-        c.model.overrides.attention_impl = "matmul"
-        # XLA:CPU runs this model's ops on one thread: two CPU devices, half the batch each,
-        # keep both cores busy (about 1.3x the steps per second here)
-        c.train.host_devices = 2
+        # (cpu_sized_model: XLA:CPU runs this model's ops on one thread, so two CPU devices with half
+        # the batch each keep both cores busy, about 1.3x the steps per second here)
         c.collect.tasks = CPU_TASKS
         c.collect.episodes = 46
         c.collect.val_episodes = 2  # 46 + 2 = 3 batches of 16
