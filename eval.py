@@ -32,7 +32,7 @@ from absl import app, flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
 
 from evla_jax.actions.names import NAMES, PAPER_NAMES  # noqa: E402  (no jax import)
-from evla_jax.training.run_status import eval_seed, trained_tasks  # noqa: E402  (no jax import)
+from evla_jax.recipes.run_status import eval_seed, trained_tasks  # noqa: E402  (no jax import)
 
 ALL = ",".join(PAPER_NAMES)  # paper Table IV; any of evla_jax/actions/names.py NAMES may be named
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Training config (defaults for eval and workdir).")

@@ -25,7 +25,7 @@ from evla_jax import cli  # noqa: E402  (first: quiets the imports below)
 cli.quiet()
 cli.check_config_flag(default="configs/sim.py")
 
-from evla_jax.training.run_status import final_loss_line, latest_step, saved_evaluation  # noqa: E402
+from evla_jax.recipes.run_status import final_loss_line, latest_step, saved_evaluation  # noqa: E402
 
 from absl import flags  # noqa: E402
 from ml_collections import config_flags  # noqa: E402
@@ -74,7 +74,7 @@ def main(argv):
     if _DISTRIBUTED.value:
         jax.distributed.initialize()
     from evla_jax.training.console import TrainingInterrupted
-    from evla_jax.training.pipeline import train_from_config
+    from evla_jax.recipes.pipeline import train_from_config
 
     try:
         result = train_from_config(config)

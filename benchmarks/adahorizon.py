@@ -87,11 +87,12 @@ def main(argv=None):
     sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
     from evla_jax.actions import adahorizon as ada
     from evla_jax.actions import ensemblers as ens
+    from evla_jax.actions import registry
 
     dev = jax.devices()[0]
     K, D = a.chunk, a.dim
     rng = np.random.default_rng(0)
-    names = a.ensemblers if a.ensemblers else list(ens.NAMES)
+    names = a.ensemblers if a.ensemblers else list(registry.NAMES)
     rows = []
 
     def add(case, batch, fn, *args):
@@ -153,7 +154,7 @@ def main(argv=None):
             opts = {"chunk_len": K, "action_dim": D}
             if name == "adahorizon":
                 opts["min_actions"] = min(4, K)
-            e = ens.get_ensembler(name, **opts)
+            e = registry.get_ensembler(name, **opts)
             step = jax.jit(e.step)
             add(f"ensembler {name}", B, synced(step), e.init(B), pred, query)
             add(f"ensembler {name}, to host", B, to_host(step), e.init(B), pred, query)

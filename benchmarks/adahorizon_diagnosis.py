@@ -5,7 +5,7 @@ task, against AR (the same discrete chunk executed whole) on the same episodes.
   nice -n 10 python benchmarks/adahorizon_diagnosis.py --checkpoint runs/sim_cpu --episodes_per_task 8
   python benchmarks/adahorizon_diagnosis.py --checkpoint RUN --ensembler adahorizon_norm:threshold=0.3
 
-Episodes: the run's trained tasks, VALIDATION seeds (training.pipeline.val_seed; never the
+Episodes: the run's trained tasks, VALIDATION seeds (recipes.pipeline.val_seed; never the
 evaluation stream the tables use), episodes 0..n-1 of rollout.episode_keys, MuJoCo C envs, the
 policy batched on the CPU (or --platform gpu). The examined ensembler (default the paper's
 adahorizon) and --compare (default ar) run side by side in one batch on the same episode keys.
@@ -217,7 +217,7 @@ def main(argv=None):
     from evla_jax.evaluation import control, rollout
     from evla_jax.evaluation import policy as P
     from evla_jax.sim import tasks as sim_tasks
-    from evla_jax.training import pipeline
+    from evla_jax.recipes import pipeline
 
     run, _, step = a.checkpoint.rpartition(":")
     run, step = (run, int(step)) if run and step.isdigit() else (a.checkpoint, None)

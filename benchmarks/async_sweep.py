@@ -95,11 +95,11 @@ def run(a, policy):
 
     import numpy as np
 
-    from evla_jax.actions.ensemblers import ensembler_from_config
+    from evla_jax.actions.registry import ensembler_from_config
     from evla_jax.evaluation import control, rollout
     from evla_jax.sim import tasks as sim_tasks
 
-    from evla_jax.training.run_status import eval_seed, trained_tasks
+    from evla_jax.recipes.run_status import eval_seed, trained_tasks
 
     cfg = getattr(policy, "run_config", None)  # a checkpoint's saved config (None: a test policy)
     if a.tasks is None:

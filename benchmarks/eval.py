@@ -81,7 +81,7 @@ def random_policy(size: str):
 def bench_sim(a):
     import numpy as np
 
-    from evla_jax.actions.ensemblers import get_ensembler
+    from evla_jax.actions.registry import get_ensembler
     from evla_jax.evaluation import control, rollout
     from evla_jax.evaluation.policy import load_policy
     from evla_jax.sim import tasks as sim_tasks

@@ -15,7 +15,7 @@ Stages (--tables, in this order):
               evaluation seeds; the threshold is a per-env state row of one compiled program, each
               (replan, min_actions) pair one ensembler group of the same batch
   quality     Table IV again at earlier checkpoints of the run (--quality_steps)
-Seeds: round r of every stage runs seed eval_seed(config) + r (training/pipeline.py: the
+Seeds: round r of every stage runs seed eval_seed(config) + r (recipes/pipeline.py: the
 evaluation stream, disjoint from training and validation), episodes 0..per_cell-1, the same in
 every cell and checkpoint (paired). Tasks: --tasks, default the run's trained tasks (eval_tasks).
 
@@ -145,7 +145,7 @@ def run_info(run: str, step):
     """(step, config) of a checkpoint, from its JSON items only (no weights read)."""
     import ml_collections
 
-    from evla_jax.training.checkpoints import Checkpointer, checkpoint_dir
+    from evla_jax.checkpoints import Checkpointer, checkpoint_dir
 
     ck = Checkpointer(checkpoint_dir(run), async_save=False)
     try:
@@ -159,13 +159,11 @@ def run_info(run: str, step):
 
 def _iii_ensemblers(spec: str) -> list[str]:
     """--iii_ensemblers as names, AdaHorizon first; an unknown name is an error naming the known ones."""
-    from evla_jax.actions import ensemblers
-
     names = [x.strip() for x in spec.split(",") if x.strip()]
-    bad = [n for n in names if n.split(":")[0] not in ensemblers.NAMES]  # name[:key=value...]
+    bad = [n for n in names if n.split(":")[0] not in NAMES]  # name[:key=value...]
     if not names or bad:
         raise SystemExit(f"--iii_ensemblers {spec!r}: {'unknown ' + ', '.join(bad) if bad else 'empty'}; "
-                         f"use names of {', '.join(ensemblers.NAMES)}")
+                         f"use names of {', '.join(NAMES)}")
     return sorted(dict.fromkeys(names), key=lambda n: n != "adahorizon")
 
 
@@ -213,7 +211,7 @@ def main(argv=None):
     from benchmarks import adahorizon_variants as AV
     from evla_jax.evaluation import evidence as ev
     from evla_jax.evaluation import policy as P
-    from evla_jax.training import pipeline
+    from evla_jax.recipes import pipeline
 
     dev = jax.devices()[0]
     card = getattr(dev, "device_kind", str(dev))

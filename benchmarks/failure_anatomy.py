@@ -59,7 +59,7 @@ def main(argv=None):
     from benchmarks import common
     from evla_jax.evaluation import policy as P, sweep
     from evla_jax.sim import collect, cpu_env, tasks as sim_tasks
-    from evla_jax.training.pipeline import EVAL_SEED_OFFSET, VAL_SEED_OFFSET
+    from evla_jax.recipes.pipeline import EVAL_SEED_OFFSET, VAL_SEED_OFFSET
 
     names = [t for t in a.tasks.split(",") if t]
     log = collections.defaultdict(list)

@@ -74,11 +74,12 @@ def main(argv=None):
     backend = a.backend or ("mjx" if platform == "gpu" else "cpu")
     cache = jax_cache.enable()
     from configs.sim import get_config
-    from evla_jax.actions.ensemblers import get_ensembler
+    from evla_jax.actions.registry import get_ensembler
     from evla_jax.data.memory import MemoryDataset
     from evla_jax.evaluation import control, policy as eval_policy, report, rollout
     from evla_jax.sim import collect, tasks as sim_tasks
-    from evla_jax.training import pipeline, trainer
+    from evla_jax.recipes import pipeline
+    from evla_jax.training import trainer
 
     os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
     dev = jax.devices()[0]

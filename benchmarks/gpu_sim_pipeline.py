@@ -284,7 +284,8 @@ def inner(a) -> None:
 
     from configs.sim import get_config
     from evla_jax.evaluation import policy as eval_policy, report, sweep
-    from evla_jax.training import pipeline, trainer
+    from evla_jax.recipes import pipeline
+    from evla_jax.training import trainer
 
     os.makedirs(a.work, exist_ok=True)
     t_inner = time.monotonic()

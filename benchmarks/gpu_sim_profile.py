@@ -137,7 +137,7 @@ def stage_small(a, rec, budget, what):
     import jax
     import jax.numpy as jnp
 
-    from evla_jax.actions.ensemblers import get_ensembler
+    from evla_jax.actions.registry import get_ensembler
     from evla_jax.evaluation import control, policy as P
     from evla_jax.sim import kinematics, tasks
 
@@ -247,7 +247,7 @@ def stage_rollout(a, rec, budget):
     import jax
 
     from evla_jax import jax_cache
-    from evla_jax.actions.ensemblers import get_ensembler
+    from evla_jax.actions.registry import get_ensembler
     from evla_jax.evaluation import control, policy as P, rollout
     from evla_jax.sim import tasks
 

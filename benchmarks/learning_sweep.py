@@ -6,7 +6,7 @@ side by side on the same expert episodes and judged on held-out data only (issue
       --total_s 540 [--eval_episodes 4] [--image_size 56]
 
 One process: (1) the scripted expert's episodes into memory, training data from config.seed and
-held-out validation episodes from the validation seed stream (training.pipeline.val_seed);
+held-out validation episodes from the validation seed stream (recipes.pipeline.val_seed);
 (2) for each variant, in order: train from scratch (train_from_config, data.source=memory),
 open-loop validation on the held-out episodes (val_l1 against the best constant action), then
 closed-loop success in the twin on VALIDATION seeds (never the final evaluation's: recipes are
@@ -95,7 +95,7 @@ def main(argv=None):
     ap.add_argument("--collect_s", type=float, default=0, help="0: collect all --episodes")
     ap.add_argument("--num_envs", type=int, default=32, help="expert episodes per collection batch")
     ap.add_argument("--final_eval_episodes", type=int, default=0,
-                    help="> 0: also evaluate each variant on the EVALUATION seeds (training.pipeline.eval_seed), "
+                    help="> 0: also evaluate each variant on the EVALUATION seeds (recipes.pipeline.eval_seed), "
                          "this many episodes per task: the reported figure, never used to choose a variant")
     ap.add_argument("--backend", default="cpu", choices=["cpu", "mjx", "auto"],
                     help="rollout path of the checks and evaluations (cpu: MuJoCo C + the policy on the device; "
@@ -121,7 +121,7 @@ def main(argv=None):
     from configs import sim as sim_configs
     from evla_jax.data.memory import MemoryDataset
     from evla_jax.sim import collect
-    from evla_jax.training import pipeline
+    from evla_jax.recipes import pipeline
 
     results = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
                "date": time.strftime("%Y-%m-%d %H:%M:%S"), "argv": sys.argv[1:], "variants": {}}

@@ -1,6 +1,6 @@
 """Peak host memory of restoring a policy from a training checkpoint: the whole TrainState
 (optimizer built, AdamW moments read; what evaluation and export did before issue 20) against
-training.checkpoints.restore_policy (Orbax partial restore of the weights only).
+checkpoints.restore_policy (Orbax partial restore of the weights only).
 
   python benchmarks/restore_memory.py                       # the `small` model (configs/sim.py:gpu), CPU
   python benchmarks/restore_memory.py --config-variant debug --repeats 1    # the debug model: a rehearsal
@@ -36,7 +36,7 @@ method, run = sys.argv[1], sys.argv[2]
 import jax, jax.numpy as jnp
 import tensorstore as ts
 from flax import nnx
-from evla_jax.training import checkpoints as C
+from evla_jax import checkpoints as C
 
 def rss_mib():
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
@@ -108,7 +108,7 @@ def write_checkpoint(run: str, variant: str, size: str | None) -> dict:
 
     from configs.sim import get_config
     from evla_jax.models.lora import trainable_filter
-    from evla_jax.training.checkpoints import Checkpointer, model_config_from
+    from evla_jax.checkpoints import Checkpointer, model_config_from
     from evla_jax.training.optimizer import OptimizerConfig, make_optimizer
     from evla_jax.training.state import TrainState
 

@@ -35,8 +35,8 @@ COLUMNS = ("t_close", "t_lift", "max_lift_cm", "min_xy_lifted_mm", "t_release", 
 
 
 def validation_seeds(text: str) -> list[int]:
-    """The comma-separated seeds, refusing any of the evaluation stream (training/pipeline.py)."""
-    from evla_jax.training.pipeline import EVAL_SEED_OFFSET, VAL_SEED_OFFSET
+    """The comma-separated seeds, refusing any of the evaluation stream (recipes/pipeline.py)."""
+    from evla_jax.recipes.pipeline import EVAL_SEED_OFFSET, VAL_SEED_OFFSET
 
     seeds = [int(s) for s in text.split(",") if s]
     bad = [s for s in seeds if EVAL_SEED_OFFSET <= s < EVAL_SEED_OFFSET + VAL_SEED_OFFSET]
@@ -82,7 +82,7 @@ def run_episodes(kind: str, task, keys, policy=None, ensembler="act_temporal", b
     reset on) block, block2, held, eef_z; per action "T N 7" action; per env success, length."""
     import jax
 
-    from evla_jax.actions.ensemblers import ensembler_from_config
+    from evla_jax.actions.registry import ensembler_from_config
     from evla_jax.evaluation import control, policy as P, rollout
     from evla_jax.sim import cpu_env, tasks as sim_tasks
 

@@ -82,7 +82,7 @@ def base_config() -> ml_collections.ConfigDict:
     # which compiles once per task (about 90 s each on an H200, so 12 tasks take ~18 min before the
     # first episode); "auto" = mjx on accelerators. The cpu path suits the few-episode checks.
     c.eval.backend = "cpu"
-    # Final evaluation seed; None: config.seed + 200_000 (training.pipeline.eval_seed), a stream
+    # Final evaluation seed; None: config.seed + 200_000 (recipes.pipeline.eval_seed), a stream
     # disjoint from the training data (config.seed) and from validation (config.seed + 100_000).
     c.eval.seed = ml_collections.FieldReference(None, field_type=int)
     return c

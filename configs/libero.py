@@ -8,7 +8,7 @@ The paper's LIBERO fine-tuning (variants spatial | object | goal | 10): OpenVLA-
       --config.init_from=CKPT_FROM_evla_jax.weights.import_openvla
 
 A small model trained from scratch on the scripted expert's LIBERO-Spatial demonstrations, written
-in the same layout by `python -m evla_jax.data.libero_demos --out=data/libero` (docs/libero.md):
+in the same layout by `python -m evla_jax.recipes.libero_demos --out=data/libero` (docs/libero.md):
 
   python train.py --config=configs/libero.py:scripted       # one GPU, about 9 minutes
   python train.py --config=configs/libero.py:scripted_cpu   # 2 CPU cores, about 60 minutes

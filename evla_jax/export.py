@@ -37,7 +37,7 @@ dtypes; export_runtime.decode_param restores them, manifest params.encoding name
 
 `export_policy(...)` is the core the CLI wraps; tests call it with a model built in the test.
 Loading needs jax only (export_runtime.py); this file imports the model and, for --checkpoint,
-training.checkpoints.restore_policy (weights only: no optimizer, nothing else from training).
+checkpoints.restore_policy (weights only: no optimizer, nothing else from training).
 """
 
 from __future__ import annotations
@@ -430,7 +430,7 @@ def main(argv=None) -> int:
     if not os.path.isdir(a.checkpoint):
         raise ValueError(f"--checkpoint={a.checkpoint}: no such folder; pass a run's workdir (train.py's "
                          f"--config.workdir, e.g. runs/sim_cpu) or its checkpoints/ folder")
-    from evla_jax.training.checkpoints import restore_policy
+    from evla_jax.checkpoints import restore_policy
 
     mcfg, graphdef, params, meta = restore_policy(a.checkpoint, a.step)  # weights only, one device
     cfg = meta["config"]

@@ -197,7 +197,7 @@ def make_fixtures(tmp: str) -> dict:
     from evla_jax import export as E
     from evla_jax.models.config import get_model_config
     from evla_jax.models.lora import trainable_filter
-    from evla_jax.training.checkpoints import Checkpointer
+    from evla_jax.checkpoints import Checkpointer
 
     cfg = get_model_config("debug")
     graphdef, abstract = nnx.split(nnx.eval_shape(lambda: cfg.create(jax.random.key(0))))

@@ -28,7 +28,7 @@ def _raise_here(exc):
 
 
 def test_project_errors_are_told_apart_from_bugs_and_library_errors():
-    from evla_jax.training.checkpoints import CheckpointError
+    from evla_jax.checkpoints import CheckpointError
 
     def caught(fn):
         try:

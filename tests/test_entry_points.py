@@ -182,7 +182,7 @@ def test_a_saved_evaluation_with_other_settings_is_not_reused(tmp_path):
     _fake_finished_run(wd, 4, {"suites": ["real"], "cells": ["adahorizon"], "episodes_per_task": 50,
                                "num_envs": 2, "seeds": [200007]})
     from configs.sim import get_config
-    from evla_jax.training.run_status import final_loss_line, saved_evaluation
+    from evla_jax.recipes.run_status import final_loss_line, saved_evaluation
 
     cfg = get_config("debug")
     cfg.workdir = wd
@@ -212,7 +212,7 @@ def test_ctrl_c_while_compiling_exits_130_with_one_line(tmp_path):
 
 @pytest.mark.slow
 def test_ctrl_c_saves_and_exits_130_twice_exits_at_once_and_the_run_resumes(tmp_path):
-    from evla_jax.training.checkpoints import Checkpointer
+    from evla_jax.checkpoints import Checkpointer
 
     wd = str(tmp_path / "run")
     # 1. one Ctrl-C once training runs: a checkpoint of the current step, exit 130, no evaluation

@@ -70,7 +70,8 @@ def _inputs(step: int):
 
 def _reference(model):
     """The in-memory policy: PolicyTransform -> predict -> unnormalize -> AdaHorizon, twice."""
-    from evla_jax.actions.ensemblers import ChunkPrediction, get_ensembler
+    from evla_jax.actions.ensemblers import ChunkPrediction
+    from evla_jax.actions.registry import get_ensembler
     from evla_jax.actions.tokenizer import ByteTokenizer
     from evla_jax.data.statistics import DatasetStatistics
     from evla_jax.models import vla
@@ -308,7 +309,7 @@ def _export_cli_with_stubs(monkeypatch, tmp_path, config: dict, flag: list):
     """`python -m evla_jax.export` on a stubbed checkpoint whose saved config is `config`, with the
     export itself stubbed: returns the (args, kwargs) export_policy was called with."""
     meta = {"config": config, "dataset_statistics": _stats(), "directory": "/run/checkpoints", "step": 7}
-    from evla_jax.training import checkpoints
+    from evla_jax import checkpoints
 
     monkeypatch.setattr(checkpoints, "restore_policy", lambda *a, **k: ("mcfg", "graphdef", "params", meta))
     calls = []
@@ -382,7 +383,7 @@ def test_a_checkpoint_whose_tokenizer_outgrows_its_vocab_is_refused(monkeypatch)
     would read word ids as action bins; load_policy refuses before building anything."""
     from evla_jax.evaluation.policy import load_policy
     from evla_jax.models.config import get_model_config
-    from evla_jax.training import checkpoints
+    from evla_jax import checkpoints
 
     meta = {"config": {"model": {"tokenizer": "builtin:words"}, "data": {}}, "directory": "/run/checkpoints",
             "dataset_statistics": _stats(), "step": 1}

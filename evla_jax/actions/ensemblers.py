@@ -42,14 +42,15 @@ Choices the SPEC leaves open (documented here, tested in tests/actions/test_ense
     Table IV theta = 0.8. Fused = (cont + disc)/2 with the gripper set to gripper_high if the
     averaged gripper > gripper_threshold (0.5), else gripper_low. Unfused steps are the raw
     continuous action (gripper not binarised).
-This file must not know about models, normalization statistics files, or environments.
+Build one by name with registry.get_ensembler (registry.py imports this file; this file never
+imports it). This file must not know about models, normalization statistics files, or environments.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -355,26 +356,3 @@ def make_hybridvla(
         return state, _full(actions, query, mad, K)
 
     return Ensembler("hybridvla", (), lambda batch: (), step, lambda s, m: s, lambda s, m: s)
-
-
-def get_ensembler(name: str, **config) -> Ensembler:
-    """Build an ensembler by name (any of registry.NAMES); `config` holds its keyword options."""
-    from evla_jax.actions import registry
-
-    return registry.get_ensembler(name, **config)
-
-
-def ensembler_from_config(cfg: Mapping) -> Ensembler:
-    """`cfg` = {"name": ..., **options} (a dict or an ml_collections ConfigDict)."""
-    from evla_jax.actions import registry
-
-    return registry.ensembler_from_config(cfg)
-
-
-def __getattr__(attr):
-    """NAMES is the registry's (evla_jax/actions/registry.py: the one list of names)."""
-    if attr == "NAMES":
-        from evla_jax.actions import registry
-
-        return registry.NAMES
-    raise AttributeError(f"module {__name__!r} has no attribute {attr!r}")

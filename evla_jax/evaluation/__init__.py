@@ -6,8 +6,8 @@ LIBERO runner (libero.py). Entry points:
   evaluate_checkpoint(checkpoint_dir, ...same...) -> dict        load_policy + evaluate (train.py)
   load_policy(checkpoint_dir) -> VLAPolicy; ExpertPolicy(); ZeroPolicy()                 (policy.py)
 
-Imports are lazy so that `import evla_jax.evaluation` stays cheap. Nothing here trains: of
-evla_jax.training only training.checkpoints (restore_policy) is used. Import direction inside:
+Imports are lazy so that `import evla_jax.evaluation` stays cheap. Nothing here trains or imports
+evla_jax.training: checkpoints are restored through evla_jax.checkpoints. Import direction inside:
 this file -> sweep -> rollout -> control (no cycles).
 """
 

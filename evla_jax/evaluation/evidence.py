@@ -7,7 +7,7 @@ holds side by side and `per_cell` episodes of each. Round r of every stage uses 
 `seed0 + r` and episode ids 0 .. per_cell-1, so the episode key (rollout.episode_keys: seed,
 suite, task, episode) of an episode is the same in every cell, every checkpoint and every
 batching: cells are compared on the same episodes (paired). `seed0` is the caller's: the
-evaluation stream (training.pipeline.eval_seed) for the tables, the validation stream for the
+evaluation stream (recipes.pipeline.eval_seed) for the tables, the validation stream for the
 Calibrator, which must not see the evaluation episodes.
 
 EpisodeLog (episodes.jsonl): one JSON line per episode (stage, checkpoint, suite, task, seed,
@@ -215,7 +215,7 @@ def run_unit(policy, unit: Unit, backend: str = "cpu", max_steps: int | None = N
 def _calibration_batch(policy, unit: Unit, task, sim_suite: str, index: int, backend: str) -> list[dict]:
     """AdaHorizon at its defaults on one batch; each record keeps the MAD of every chunk the
     episode queried ("queries K"), what the Calibrator reads."""
-    from evla_jax.actions.ensemblers import ensembler_from_config
+    from evla_jax.actions.registry import ensembler_from_config
     from evla_jax.evaluation import control
 
     (cell,) = unit.cells

@@ -370,7 +370,7 @@ def run_libero(policy, suites: Sequence[str] = ("libero_spatial",), trials: int 
                progress: bool = True, jpeg: bool = True) -> dict:
     """Evaluate `policy` (a Policy, or a checkpoint folder for load_policy) on LIBERO suites with
     each ensembler; reports as the sim sweep's (report.py) when `out_dir` is given."""
-    from evla_jax.actions.ensemblers import ensembler_from_config
+    from evla_jax.actions.registry import ensembler_from_config
     from evla_jax.evaluation import policy as P
     from evla_jax.evaluation import report, sweep
 

@@ -322,7 +322,7 @@ def load_policy(checkpoint_dir: str, step: int | None = None, dataset: str | Non
                 render_size: int | None = None, serving_layout: str = "auto",
                 serving_table: str | None = None) -> VLAPolicy:
     """The VLA saved by train.py in `checkpoint_dir` (a run's workdir or its checkpoints/ folder):
-    model config and weights (training.checkpoints.restore_policy: weights only, no optimizer),
+    model config and weights (checkpoints.restore_policy: weights only, no optimizer),
     the dataset statistics (`dataset` picks one of several; default the config's first dataset),
     the prompt tokenizer, the eval crop and the dataset's action mode.
 
@@ -336,7 +336,7 @@ def load_policy(checkpoint_dir: str, step: int | None = None, dataset: str | Non
     from evla_jax.data.augment import AugmentConfig
     from evla_jax.data.datasets import get_spec
     from evla_jax.data.statistics import load_statistics
-    from evla_jax.training.checkpoints import restore_policy
+    from evla_jax.checkpoints import restore_policy
 
     serving.check_layout(serving_layout)  # before the restore: a typo fails fast
     mcfg, graphdef, params, meta = restore_policy(checkpoint_dir, step)

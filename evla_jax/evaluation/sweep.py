@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from evla_jax.actions import registry
-from evla_jax.actions.ensemblers import NAMES, ensembler_from_config, get_ensembler
+from evla_jax.actions.registry import NAMES, ensembler_from_config, get_ensembler
 from evla_jax.evaluation import control, rollout
 from evla_jax.sim import tasks as sim_tasks
 

@@ -28,6 +28,7 @@ choose it with ViTConfig.mlp_act="gelu_tanh" when importing non-timm weights.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Optional
 
 import jax
@@ -35,8 +36,82 @@ import jax.numpy as jnp
 from flax import nnx
 
 from evla_jax.models import layers
-from evla_jax.models.config import ViTConfig
 from evla_jax.models.lora import Linear
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+SIGLIP_MEAN = (0.5, 0.5, 0.5)
+SIGLIP_STD = (0.5, 0.5, 0.5)
+
+# size name -> (width, depth, heads, mlp_dim). "mu*"/"small*" are this project's scratch sizes.
+VIT_SIZES = {
+    "mu": (32, 3, 2, 64),
+    "mu-so": (48, 3, 2, 96),
+    "mini": (96, 3, 2, 192),  # the CPU default's towers: cheap beside its decoder (configs/sim.py)
+    "small": (256, 6, 4, 1024),
+    "small-so": (288, 6, 4, 1072),
+    "Ti": (192, 12, 3, 768),
+    "S": (384, 12, 6, 1536),
+    "B": (768, 12, 12, 3072),
+    "L": (1024, 24, 16, 4096),
+    "So400m": (1152, 27, 16, 4304),  # timm: mlp_ratio 3.7362 -> int(1152 * 3.7362) = 4304
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class ViTConfig:
+    """One ViT tower (timm VisionTransformer semantics, pre-norm blocks, qkv bias)."""
+
+    variant: str
+    width: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+    patch_size: int
+    num_registers: int = 0
+    class_token: bool = False
+    layer_scale_init: float | None = None  # None: no LayerScale (SigLIP); DINOv2: 1e-5
+    mlp_act: str = "gelu"  # exact erf GELU for both towers in timm (see vit.py docstring)
+    norm_eps: float = 1e-6
+    pixel_mean: tuple = IMAGENET_MEAN
+    pixel_std: tuple = IMAGENET_STD
+    feature_block: int = -2  # python index into blocks: -2 = output of the second-to-last block
+
+    @property
+    def num_prefix_tokens(self) -> int:
+        return int(self.class_token) + self.num_registers
+
+    @property
+    def feature_block_index(self) -> int:
+        return self.feature_block % self.depth
+
+
+def _decode_variant(variant: str):
+    try:
+        size, patch = variant.split("/")
+        width, depth, heads, mlp = VIT_SIZES[size]
+        return dict(width=width, depth=depth, num_heads=heads, mlp_dim=mlp, patch_size=int(patch))
+    except (ValueError, KeyError):
+        raise ValueError(
+            f"bad ViT variant {variant!r}; use '<size>/<patch>' with size in {sorted(VIT_SIZES)}"
+        ) from None
+
+
+def dinov2_config(variant: str = "L/14", **overrides) -> ViTConfig:
+    """DINOv2 with 4 registers (timm vit_*_patch14_reg4_dinov2): cls + 4 reg tokens, LayerScale."""
+    kw = dict(variant=variant, **_decode_variant(variant), num_registers=4, class_token=True,
+              layer_scale_init=1e-5, pixel_mean=IMAGENET_MEAN, pixel_std=IMAGENET_STD)
+    kw.update(overrides)
+    return ViTConfig(**kw)
+
+
+def siglip_config(variant: str = "So400m/14", **overrides) -> ViTConfig:
+    """SigLIP image tower as timm builds it (vit_so400m_patch14_siglip_224): no prefix tokens."""
+    kw = dict(variant=variant, **_decode_variant(variant), num_registers=0, class_token=False,
+              layer_scale_init=None, pixel_mean=SIGLIP_MEAN, pixel_std=SIGLIP_STD)
+    kw.update(overrides)
+    return ViTConfig(**kw)
+
 
 
 class PatchEmbed(nnx.Module):

@@ -34,7 +34,7 @@ PHASES = ("reach_above", "descend", "close", "lift", "carry", "place", "release"
 # open_drawer episodes (32 of 32 with one), at the cost of one frame seen twice (the pull's first).
 CLOSE_STEPS, DRAWER_CLOSE_STEPS, RELEASE_STEPS, STALL_STEPS = 0, 1, 3, 40
 # Bumped whenever the expert's behaviour (and so its recorded labels) changes; collected datasets
-# record it (training/pipeline.collect_record) so a run never trains on an older expert's episodes.
+# record it (recipes/pipeline.collect_record) so a run never trains on an older expert's episodes.
 # 2: CLOSE_STEPS 4 -> 0 (drawers 1).
 VERSION = 2
 # per free body (FREE_BODIES order): the yaw period of its grasp (a cube looks the same every

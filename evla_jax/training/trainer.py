@@ -20,7 +20,7 @@ import numpy as np
 
 from evla_jax.training import console, param_init
 from evla_jax.training import sharding as shd
-from evla_jax.training.checkpoints import Checkpointer, CheckpointError, abstract_with_shardings, model_config_from
+from evla_jax.checkpoints import Checkpointer, CheckpointError, abstract_with_shardings, model_config_from
 from evla_jax.training.loss import LossConfig
 from evla_jax.training.optimizer import OptimizerConfig, make_optimizer
 from evla_jax.training.state import TrainState, make_train_step

@@ -202,7 +202,7 @@ def export_checkpoint(ckpt_dir: str, out_dir: str, **kw) -> dict:
 
 def export_run(run_dir: str, out_dir: str, step: Optional[int] = None, **kw) -> dict:
     """Export a train.py run (its workdir or checkpoints/ folder; default the latest step)."""
-    from evla_jax.training.checkpoints import restore_policy
+    from evla_jax.checkpoints import restore_policy
 
     cfg, _, params, meta = restore_policy(run_dir, step)  # weights only: no optimizer state read
     tok = (meta["config"].get("model") or {}).get("tokenizer")

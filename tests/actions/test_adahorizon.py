@@ -22,6 +22,7 @@ from hypothesis.extra import numpy as hnp
 
 from evla_jax.actions import adahorizon as ada
 from evla_jax.actions import ensemblers as ens
+from evla_jax.actions import registry
 from evla_jax.actions.calibrate import Calibrator, load_thresholds
 
 T, D, B = 8, 7, 4
@@ -213,7 +214,7 @@ def test_bad_inputs_raise():
     with pytest.raises(ValueError, match="min_actions=0 must be >= 1"):
         ada.adahorizon(c, c, s, ada.AdaHorizonConfig(min_actions=0))
     with pytest.raises(ValueError, match="non-negative integer"):
-        ens.get_ensembler("adahorizon", max_replan_count=2.5)
+        registry.get_ensembler("adahorizon", max_replan_count=2.5)
     # pytree utilities rebuild the config with placeholder leaves: that must not raise
     jax.tree_util.tree_map(lambda x: 0, ada.AdaHorizonConfig())
     with pytest.raises(ValueError, match="exceeds the chunk length"):
@@ -225,7 +226,7 @@ def test_bad_inputs_raise():
 # ----------------------------------------------------------------- sequences through the ensembler
 
 _SEQ_CFGS = [{}, {"max_replan_count": 2, "next_task_thresh": 1}]
-_SEQ_ENS = [ens.get_ensembler("adahorizon", **c) for c in _SEQ_CFGS]
+_SEQ_ENS = [registry.get_ensembler("adahorizon", **c) for c in _SEQ_CFGS]
 _SEQ_FNS = [(jax.jit(e.step), jax.jit(e.reset), jax.jit(e.reset_task)) for e in _SEQ_ENS]
 _NB = 3
 
@@ -319,7 +320,7 @@ def test_calibrator_percentiles_of_successful_episodes(tmp_path):
     for task in ("a", "b"):
         assert back[task] == pytest.approx(table[task], rel=1e-12)  # JSON keeps the float64 values
     assert json.loads(path.read_text())["tasks"]["a"]["episodes"] == 2
-    state = ens.with_thresholds(ens.get_ensembler("adahorizon").init(3), thr, rthr)
+    state = ens.with_thresholds(registry.get_ensembler("adahorizon").init(3), thr, rthr)
     np.testing.assert_allclose(np.asarray(state.threshold), thr)
 
 

@@ -19,7 +19,7 @@ from evla_jax.actions.normalize import unnormalize
 from evla_jax.types import PolicyOutput
 
 K, D, B = 8, 7, 3
-ENS = {n: ens.get_ensembler(n) for n in registry.PAPER_NAMES}  # the variants: test_variants.py
+ENS = {n: registry.get_ensembler(n) for n in registry.PAPER_NAMES}  # the variants: test_variants.py
 STEP = {n: jax.jit(e.step) for n, e in ENS.items()}
 RESET = {n: jax.jit(e.reset) for n, e in ENS.items()}
 ALL = np.ones((B,), bool)
@@ -145,7 +145,7 @@ def test_per_step_ensemblers_match_reference_over_an_episode(name, ref):
 
 
 def test_act_source_disc_uses_discrete_chunk():
-    e = ens.get_ensembler("act_temporal", source="disc")
+    e = registry.get_ensembler("act_temporal", source="disc")
     cont = np.zeros((B, K, D), np.float32)
     _, out = jax.jit(e.step)(e.init(B), _pred(cont, cont + 2.0), ALL)
     np.testing.assert_array_equal(np.asarray(out.actions), cont + 2.0)
@@ -207,7 +207,7 @@ def test_hybridvla_fuses_above_theta_and_falls_back_below():
     np.testing.assert_allclose(a[5], [0.3] * 6 + [0.0], rtol=1e-6)
     assert np.asarray(out.horizon).tolist() == [8, 8, 8]
     # A mean exactly at theta is not above it (0.75 and its sums are exact in float32).
-    at = ens.get_ensembler("hybridvla", theta=0.75)
+    at = registry.get_ensembler("hybridvla", theta=0.75)
     conf_at = conf.copy()
     conf_at[:, 0, :6] = 0.75
     conf_at[:, 4, :6] = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5]
@@ -216,7 +216,7 @@ def test_hybridvla_fuses_above_theta_and_falls_back_below():
         np.testing.assert_array_equal(np.asarray(out_at.actions[0, k]), cont[0, k])
     np.testing.assert_allclose(np.asarray(out_at.actions[0, 6]), fused, rtol=1e-6)
     # The HybridVLA code's rule "sum > 5.8 of 6" is theta = 5.8 / 6.
-    strict = ens.get_ensembler("hybridvla", theta=5.8 / 6)
+    strict = registry.get_ensembler("hybridvla", theta=5.8 / 6)
     _, out = jax.jit(strict.step)(strict.init(B), _pred(cont, disc, conf), ALL)
     np.testing.assert_array_equal(np.asarray(out.actions[0, 0]), cont[0, 0])  # sum 5.4
 
@@ -263,16 +263,16 @@ def test_act_reset_forgets_history():
 
 def test_get_ensembler_errors_and_config():
     with pytest.raises(ValueError, match="unknown ensembler"):
-        ens.get_ensembler("temporal")
+        registry.get_ensembler("temporal")
     with pytest.raises(ValueError, match="no option"):
-        ens.get_ensembler("cogact", m=0.01)
+        registry.get_ensembler("cogact", m=0.01)
     with pytest.raises(ValueError, match="source"):
-        ens.get_ensembler("cogact", source="both")
+        registry.get_ensembler("cogact", source="both")
     with pytest.raises(ValueError, match="theta"):
-        ens.get_ensembler("hybridvla", theta=5.8)
+        registry.get_ensembler("hybridvla", theta=5.8)
     with pytest.raises(ValueError, match="exceeds the chunk length"):
-        ens.get_ensembler("adahorizon", chunk_len=3)
-    e = ens.ensembler_from_config({"name": "hybridvla", "theta": 0.9})
+        registry.get_ensembler("adahorizon", chunk_len=3)
+    e = registry.ensembler_from_config({"name": "hybridvla", "theta": 0.9})
     assert e.name == "hybridvla" and e.config == (("theta", 0.9),)
     with pytest.raises(ValueError, match=r"\(B, 8, 7\)"):
         ENS["cont"].step((), _pred(np.zeros((B, 4, D))), ALL)

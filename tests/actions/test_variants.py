@@ -131,7 +131,7 @@ def test_the_normalized_rule_ignores_the_action_units_where_the_papers_does_not(
         _, out = jax.jit(e.step)(e.init(B), _pred(cont * scale, disc * scale), ALL)
         horizons.append(np.asarray(out.horizon).tolist())
     assert horizons[0] == horizons[1]
-    paper = ens.get_ensembler("adahorizon")
+    paper = registry.get_ensembler("adahorizon")
     raw = [np.asarray(jax.jit(paper.step)(paper.init(B), _pred(cont * s, disc * s), ALL)[1].horizon).tolist()
            for s in (np.ones(D, np.float32), mm)]
     assert raw[0] != raw[1]
@@ -149,7 +149,7 @@ def test_the_gripper_is_judged_on_its_own():
         e, _ = registry.build("adahorizon_norm", {"gripper_threshold": gthr}, q01=Q01, q99=Q99)
         _, out = jax.jit(e.step)(e.init(B), _pred(cont, disc), ALL)
         assert np.asarray(out.horizon).tolist() == [want] * B
-    paper = ens.get_ensembler("adahorizon")
+    paper = registry.get_ensembler("adahorizon")
     assert np.asarray(paper.step(paper.init(B), _pred(cont, disc), ALL)[1].horizon).tolist() == [5] * B
 
 
@@ -241,7 +241,7 @@ def test_registry_is_the_one_list_of_names():
     from evla_jax.evaluation import evidence, evidence_report
 
     assert registry.PAPER_NAMES == ("cont", "ar", "adahorizon", "act_temporal", "cogact", "hybridvla")
-    assert ens.NAMES == registry.NAMES and set(registry.PAPER_NAMES) < set(registry.NAMES)
+    assert set(registry.PAPER_NAMES) < set(registry.NAMES)
     assert evidence.ENSEMBLERS == registry.PAPER_NAMES
     assert set(evidence_report.PAPER_IV) == set(registry.PAPER_NAMES)
     with pytest.raises(ValueError, match="unknown ensembler"):

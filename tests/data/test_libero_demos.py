@@ -1,4 +1,4 @@
-"""The LIBERO demonstration writer (evla_jax.data.libero_demos).
+"""The LIBERO demonstration writer (evla_jax.recipes.libero_demos).
 
 Always (a stand-in for the LIBERO episodes, the real writer, index and tfds dataset): resume after
 an interruption, retries of failed attempts, settings checks, and the dataset read back through the
@@ -13,7 +13,7 @@ import os
 import numpy as np
 import pytest
 
-from evla_jax.data import libero_demos as D
+from evla_jax.recipes import libero_demos as D
 from evla_jax.evaluation import libero
 from tests.isolated import in_subprocess
 from tests.require import require

@@ -23,7 +23,7 @@ def write_random_checkpoint(workdir: str, variant: str = "debug", steps=(3,), se
 
     from configs.sim import get_config
     from evla_jax.models.lora import trainable_filter
-    from evla_jax.training.checkpoints import Checkpointer, model_config_from
+    from evla_jax.checkpoints import Checkpointer, model_config_from
     from evla_jax.training.optimizer import OptimizerConfig, make_optimizer
     from evla_jax.training.state import TrainState
     from tests.training.restore_worker import stats_json

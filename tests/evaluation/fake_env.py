@@ -100,7 +100,7 @@ def main():
     """Two tasks of two suites through the rollout program; prints the compile counts (JSON)."""
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
     from evla_jax import jax_cache
-    from evla_jax.actions.ensemblers import get_ensembler
+    from evla_jax.actions.registry import get_ensembler
     from evla_jax.evaluation import control, rollout
     from evla_jax.sim import tasks
 

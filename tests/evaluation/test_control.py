@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from evla_jax.actions.ensemblers import ChunkPrediction, get_ensembler, with_thresholds
+from evla_jax.actions.ensemblers import ChunkPrediction, with_thresholds
+from evla_jax.actions.registry import get_ensembler
 from evla_jax.evaluation import control
 
 K, D, T = 8, 7, 24

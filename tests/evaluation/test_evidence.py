@@ -245,7 +245,7 @@ def test_script_end_to_end_on_a_random_checkpoint(tmp_path):
     """benchmarks/evidence.py on a random-weight debug checkpoint (load_policy), MuJoCo C: the
     evaluation seed stream of the run's config, then a resume that finds everything done."""
     from benchmarks import evidence as script
-    from evla_jax.training import pipeline
+    from evla_jax.recipes import pipeline
     from tests.evaluation.evidence_checkpoint import write_random_checkpoint
 
     run = write_random_checkpoint(str(tmp_path / "run"), "debug", steps=(3,))

@@ -70,7 +70,7 @@ def test_vla_policy_matches_the_shared_transform(built):
 
 
 def test_load_policy_restores_what_training_saved(built, tmp_path):
-    from evla_jax.training.checkpoints import Checkpointer
+    from evla_jax.checkpoints import Checkpointer
 
     c, built = built
     stats = _stats("libero_spatial_no_noops")

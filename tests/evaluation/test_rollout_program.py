@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from evla_jax import jax_cache
-from evla_jax.actions.ensemblers import get_ensembler
+from evla_jax.actions.registry import get_ensembler
 from evla_jax.evaluation import control, rollout
 from evla_jax.sim import tasks as sim_tasks
 from tests.evaluation import fake_env

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from evla_jax import evaluation
-from evla_jax.actions.ensemblers import ChunkPrediction, get_ensembler
+from evla_jax.actions.ensemblers import ChunkPrediction
+from evla_jax.actions.registry import get_ensembler
 from evla_jax.evaluation import control, rollout
 from evla_jax.sim import tasks as sim_tasks
 

@@ -66,7 +66,7 @@ IMPORTS = textwrap.dedent("""
     import json, sys
     import evla_jax.evaluation, evla_jax.export, evla_jax.weights.export_hf
     from evla_jax.evaluation import control, libero, policy, report, rollout, sweep
-    from evla_jax.training.checkpoints import restore_policy
+    from evla_jax.checkpoints import restore_policy
     if len(sys.argv) > 1:  # the calls too: their lazy imports
         p = policy.load_policy(sys.argv[1])
         restore_policy(sys.argv[1])
@@ -75,10 +75,10 @@ IMPORTS = textwrap.dedent("""
 
 
 @pytest.mark.parametrize("call", [False, True], ids=["import", "load_policy"])
-def test_evaluation_and_export_use_only_the_checkpoint_module_of_training(run, call):
+def test_evaluation_and_export_import_nothing_of_training(run, call):
     env = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
     r = subprocess.run([sys.executable, "-c", IMPORTS] + ([run] if call else []), capture_output=True,
                        text=True, env=env, cwd=ROOT, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     loaded = json.loads(r.stdout.strip().splitlines()[-1])
-    assert loaded == ["evla_jax.training", "evla_jax.training.checkpoints"]
+    assert loaded == []  # the checkpoints they restore from are a layer below training (evla_jax.checkpoints)

@@ -36,7 +36,7 @@ def files_under(folder) -> list[str]:
 # -- a checkpoint folder of another model size ----------------------------------------------
 def test_resuming_from_a_checkpoint_of_another_model_size_names_both(tmp_path):
     from evla_jax.training import trainer
-    from evla_jax.training.checkpoints import CheckpointError, Checkpointer
+    from evla_jax.checkpoints import CheckpointError, Checkpointer
     from tests.training.configs_for_tests import debug_config
 
     cfg = debug_config(str(tmp_path / "run"), steps=1, batch_size=2)

@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from evla_jax.training.checkpoints import CheckpointError, Checkpointer, restore_policy
+from evla_jax.checkpoints import CheckpointError, Checkpointer, restore_policy
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 

@@ -89,7 +89,7 @@ def test_a_killed_dataset_write_is_never_taken_for_complete(tmp_path, mode, over
     found = dataset_state(data_dir)
     assert isinstance(found, str) and found.startswith("absent"), found  # no half dataset to read
     assert leftovers(data_dir)  # what the kill left, hidden beside it
-    from evla_jax.training.pipeline import ensure_sim_dataset  # train.py's "is it there?" check
+    from evla_jax.recipes.pipeline import ensure_sim_dataset  # train.py's "is it there?" check
 
     class _C(dict):
         __getattr__ = dict.get

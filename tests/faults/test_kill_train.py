@@ -80,7 +80,7 @@ def test_the_training_run_removes_what_killed_saves_left_and_readers_do_not(tmp_
 
     import numpy as np
 
-    from evla_jax.training.checkpoints import Checkpointer
+    from evla_jax.checkpoints import Checkpointer
 
     d = tmp_path / "checkpoints"
     ck = Checkpointer(str(d), async_save=False)

@@ -89,7 +89,7 @@ def test_ood_env_episodes_do_not_depend_on_the_training_modes():
 
 def test_collection_applies_the_configured_look_and_rejects_ood():
     from configs import sim as sim_configs
-    from evla_jax.training import pipeline
+    from evla_jax.recipes import pipeline
 
     c = sim_configs.get_config("cpu")
     assert {int(t.appearance) for t in pipeline._collect_tasks(c)} == {tasks.APPEARANCE_DEFAULT}

@@ -92,7 +92,7 @@ def test_fast_mjx_scan_follows_mujoco_c():
 
     import jax.numpy as jnp
 
-    from evla_jax.actions.ensemblers import get_ensembler
+    from evla_jax.actions.registry import get_ensembler
     from evla_jax.evaluation import control, policy as P, rollout
 
     task = dataclasses.replace(tasks.get_task("real/pick_block_away"), max_steps=FAST_STEPS)

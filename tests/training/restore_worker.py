@@ -62,7 +62,7 @@ def write_checkpoint(workdir: str, *, mesh=None, fsdp_min_size: int = 1024, **ov
 
     from evla_jax.models.lora import trainable_filter
     from evla_jax.training import sharding as shd
-    from evla_jax.training.checkpoints import Checkpointer, model_config_from
+    from evla_jax.checkpoints import Checkpointer, model_config_from
     from evla_jax.training.optimizer import OptimizerConfig, make_optimizer
     from evla_jax.training.state import TrainState
 
@@ -99,7 +99,7 @@ def main(out: str) -> dict:
     from jax.sharding import NamedSharding, PartitionSpec as P
 
     from evla_jax.training import sharding as shd
-    from evla_jax.training.checkpoints import restore_policy
+    from evla_jax.checkpoints import restore_policy
 
     assert jax.device_count() == 8, jax.devices()
     mesh = shd.make_mesh(1, 8)

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from evla_jax.training import console, trainer
-from evla_jax.training.checkpoints import Checkpointer
+from evla_jax.checkpoints import Checkpointer
 from tests.training.configs_for_tests import debug_config
 
 

@@ -130,7 +130,7 @@ class _KeyEcho:
 
 
 def test_every_batch_gets_its_own_augmentation_key_and_resume_continues_the_stream():
-    from evla_jax.training.pipeline import TransformSource
+    from evla_jax.recipes.pipeline import TransformSource
 
     full = TransformSource(_CountingLoader, _KeyEcho(), seed=3, kind="memory")
     seq = [next(full) for _ in range(5)]
@@ -317,7 +317,8 @@ def _wire(c, monkeypatch):
     from evla_jax.evaluation import policy as ev_policy
     from evla_jax.evaluation.policy import ZeroPolicy
     from evla_jax.sim import collect
-    from evla_jax.training import pipeline, trainer
+    from evla_jax.recipes import pipeline
+    from evla_jax.training import trainer
 
     calls, streams = [], {}
     real_collect = collect.collect
@@ -363,7 +364,7 @@ def _wire(c, monkeypatch):
 
 def test_train_from_config_seeds_augmentation_and_disjoint_layouts(recorder, monkeypatch, tmp_path):
     """The debug variant end to end through train_from_config's own wiring."""
-    from evla_jax.training import pipeline
+    from evla_jax.recipes import pipeline
 
     c = _sim_config("debug", tmp_path)
     c.collect.tasks = "pick_block_away,open_drawer"
@@ -409,7 +410,7 @@ def test_layouts_of_the_three_seed_streams_are_disjoint(variant, recorder, tmp_p
     """configs/sim.py's variants at their real episode counts: the keys collect.collect and the
     evaluator derive (recorded at the env / run_batch boundary) give disjoint layouts."""
     from evla_jax.sim import collect, tasks as sim_tasks
-    from evla_jax.training import pipeline
+    from evla_jax.recipes import pipeline
 
     c = _sim_config(variant, tmp_path)
     tasks = pipeline._collect_tasks(c)
@@ -450,7 +451,7 @@ def test_a_collected_dataset_keeps_its_options_and_refuses_other_ones(monkeypatc
 
     from evla_jax.data import write
     from evla_jax.sim import collect
-    from evla_jax.training import pipeline
+    from evla_jax.recipes import pipeline
 
     made = []
 

@@ -15,7 +15,7 @@ sys.modules["tensorflow"] = None  # any TensorFlow import now fails
 sys.modules["tensorflow_datasets"] = None
 os.environ["JAX_PLATFORMS"] = "cpu"
 from configs.so101 import get_config
-from evla_jax.training.pipeline import train_from_config
+from evla_jax.recipes.pipeline import train_from_config
 
 c = get_config("debug")
 c.workdir, c.train.async_save = sys.argv[1], False

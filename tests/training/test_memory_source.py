@@ -18,7 +18,7 @@ os.environ["JAX_PLATFORMS"] = "cpu"
 import numpy as np
 from configs.sim import get_config
 from evla_jax.data.memory import MemoryDataset
-from evla_jax.training.pipeline import train_from_config
+from evla_jax.recipes.pipeline import train_from_config
 
 from tests.training.test_memory_source import config_and_episodes
 
@@ -56,7 +56,7 @@ def config_and_episodes(workdir):
 def test_train_from_config_memory_source_in_process(tmp_path):
     import numpy as np
 
-    from evla_jax.training.pipeline import train_from_config
+    from evla_jax.recipes.pipeline import train_from_config
 
     c, ds, actions = config_and_episodes(tmp_path / "run")
     out = train_from_config(c, log=lambda s: None, memory={ds.name: ds}, progress=False)

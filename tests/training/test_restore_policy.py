@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import tensorstore as ts
 
-from evla_jax.training.checkpoints import (Checkpointer, CheckpointError, abstract_with_shardings,
+from evla_jax.checkpoints import (Checkpointer, CheckpointError, abstract_with_shardings,
                                            restore_policy)
 from tests.training import restore_worker as W
 

@@ -12,7 +12,7 @@ import pytest
 
 from evla_jax.training import sharding as shd
 from evla_jax.training import trainer
-from evla_jax.training.checkpoints import Checkpointer, CheckpointError, abstract_with_shardings
+from evla_jax.checkpoints import Checkpointer, CheckpointError, abstract_with_shardings
 from tests.training.configs_for_tests import debug_config
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))

@@ -14,7 +14,7 @@ from evla_jax import cli
 assert cli.host_devices(2)
 import jax
 from tests.training.test_memory_source import config_and_episodes
-from evla_jax.training.pipeline import train_from_config
+from evla_jax.recipes.pipeline import train_from_config
 
 c, ds, _ = config_and_episodes(sys.argv[1])
 c.collect.tasks = "open_drawer"

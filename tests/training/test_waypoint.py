@@ -80,7 +80,7 @@ def test_waypoint_head_learns_through_the_train_step(tmp_path):
 def test_held_out_validation_reports_the_waypoint_head(tmp_path):
     """train_from_config with the head on: the held-out rows carry val_waypoint_* with the ratio
     l1 / const, and the constant is the per-dimension median's error on the held-out targets."""
-    from evla_jax.training.pipeline import train_from_config
+    from evla_jax.recipes.pipeline import train_from_config
     from tests.training.test_memory_source import config_and_episodes
 
     c, ds, _ = config_and_episodes(tmp_path / "run")

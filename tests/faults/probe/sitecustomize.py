@@ -24,7 +24,8 @@ if _PATH:
         import functools
 
         from evla_jax.data import loader, sampler
-        from evla_jax.training import checkpoints, trainer
+        from evla_jax import checkpoints
+        from evla_jax.training import trainer
 
         build_block = sampler.DatasetStream._build
 

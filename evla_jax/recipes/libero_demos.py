@@ -1,7 +1,7 @@
 """Write scripted-expert demonstrations from the real LIBERO benchmark as an RLDS dataset in the
 layout of OpenVLA-OFT's `modified_libero_rlds`, resumably.
 
-  python -m evla_jax.data.libero_demos --suite=libero_spatial --out=DIR [--episodes_per_task=50]
+  python -m evla_jax.recipes.libero_demos --suite=libero_spatial --out=DIR [--episodes_per_task=50]
       [--tasks=0,1] [--resolution=256] [--no_wrist] [--init=random|benchmark] [--seed=0]
       [--name=libero_spatial_no_noops] [--workers=1] [--max_attempts=3] [--keep_episodes]
 
@@ -361,7 +361,7 @@ def _append_report(path: str, res: dict, argv) -> None:
     import platform
 
     entry = dict(res, date=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-                 command="python -m evla_jax.data.libero_demos " + " ".join(argv),
+                 command="python -m evla_jax.recipes.libero_demos " + " ".join(argv),
                  machine=f"{platform.node()} ({os.cpu_count()} cpus, {platform.processor() or platform.machine()})")
     old = []
     if os.path.isfile(path):
@@ -373,7 +373,7 @@ def _append_report(path: str, res: dict, argv) -> None:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    ap = argparse.ArgumentParser(prog="python -m evla_jax.data.libero_demos", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m evla_jax.recipes.libero_demos", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="libero_spatial")
     ap.add_argument("--out", default="", help="data_dir: the dataset lands in OUT/<name>/1.0.0")

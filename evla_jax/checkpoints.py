@@ -22,15 +22,15 @@ restores onto 1 (or another mesh). Missing or corrupt checkpoints raise `Checkpo
 
 `restore_policy(dir)` is the one way to get a trained policy's weights back (evaluation, export,
 the Hugging Face export): Orbax's partial restore of state/trainable and state/frozen only, so
-the optimizer state is neither built nor read. It needs the model code, never optax or the rest
-of evla_jax.training: evaluation and export import this module and nothing else from training.
+the optimizer state is neither built nor read. It needs the model code, never optax or evla_jax.training:
+this module sits below training, evaluation, export and weights (all of them use it), and imports
+none of them.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import signal
 import sys
 import time
 from typing import Any
@@ -246,29 +246,6 @@ def write_json_atomic(path: str, obj: Any) -> None:
     with open(tmp, "w") as f:
         json.dump(obj, f, indent=2)
     os.replace(tmp, path)
-
-
-class StopSignal:
-    """Sets `.stop` on SIGTERM/SIGINT so the loop can save a checkpoint and exit cleanly."""
-
-    def __init__(self):
-        self.stop = False
-        self._old = {}
-
-    def __enter__(self):
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            try:
-                self._old[sig] = signal.signal(sig, self._handle)
-            except ValueError:  # not the main thread
-                pass
-        return self
-
-    def _handle(self, signum, frame):
-        self.stop = True
-
-    def __exit__(self, *exc):
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
 
 
 # ----------------------------------------------------------------------------- a policy's weights

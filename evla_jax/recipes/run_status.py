@@ -1,7 +1,8 @@
 """What a run folder says about itself, read without jax, Orbax or the model (train.py asks
 before it imports them): the newest complete checkpoint step, a saved evaluation report that
-matches the config's eval settings, its evaluation seed and trained tasks, the final loss of a finished run (train_summary.json,
-written by training/console.py). Nothing here writes.
+matches the config's eval settings, its seed streams (training, validation, evaluation) and
+trained tasks, the final loss of a finished run (train_summary.json, written by
+training/console.py). Nothing here writes, and nothing here imports jax.
 """
 
 from __future__ import annotations
@@ -41,14 +42,28 @@ def saved_evaluation(config, step: int) -> str | None:
     return None
 
 
+# Episode layouts come from three disjoint seed streams (tests/training/test_seeds.py checks it):
+# training data from config.seed; held-out validation (open-loop episodes and the closed-loop
+# curve) from config.seed + VAL_SEED_OFFSET; the final evaluation from config.eval.seed
+# (configs/common.py: config.seed + EVAL_SEED_OFFSET). Recipes are chosen on validation only.
+VAL_SEED_OFFSET = 100_000
+EVAL_SEED_OFFSET = 200_000
+
+
+def val_seed(config) -> int:
+    """The held-out validation stream of a config: config.seed + VAL_SEED_OFFSET."""
+    return int(config.get("seed", 7)) + VAL_SEED_OFFSET
+
+
 def eval_seed(config) -> int:
-    """training.pipeline.eval_seed without importing it (it imports jax), of a ConfigDict or of a
-    checkpoint's saved config (a dict): config.eval.seed, else config.seed + 200000 (disjoint from
-    the run's training and validation episodes); 200007 for no config (the default seed 7)."""
+    """The final evaluation's seed, of a ConfigDict or of a checkpoint's saved config (a dict):
+    config.eval.seed, else config.seed + EVAL_SEED_OFFSET (disjoint from the run's training and
+    validation episodes); 200007 for no config (the default seed 7)."""
     if config is None:
-        return 7 + 200_000
-    seed = (config.get("eval") or {}).get("seed", None)
-    return int(seed) if seed is not None else int(config.get("seed", 7)) + 200_000
+        return 7 + EVAL_SEED_OFFSET
+    ev = config.get("eval") or {}
+    seed = ev.get("seed", None) if hasattr(ev, "get") else None
+    return int(seed) if seed is not None else int(config.get("seed", 7)) + EVAL_SEED_OFFSET
 
 
 def trained_tasks(config) -> list[str] | None:
