@@ -84,7 +84,6 @@ def main(argv=None):
     import jax.numpy as jnp
     import numpy as np
 
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
     from evla_jax.actions import adahorizon as ada
     from evla_jax.actions import ensemblers as ens
     from evla_jax.actions import registry

@@ -24,7 +24,6 @@ import subprocess
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 
 VARIANTS = {
     "before": dict(prompt="openvla", max_tokens=160, attention_impl=None, host_devices=0),

@@ -78,7 +78,6 @@ def _fake_dataset(root, name, episodes, steps):
 def main(argv=None):
     a = parse_args(argv)
     os.environ["JAX_PLATFORMS"] = {"cpu": "cpu", "gpu": "cuda"}[a.platform]
-    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
     import jax
 
     from evla_jax.actions.tokenizer import ByteTokenizer

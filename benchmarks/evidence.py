@@ -45,7 +45,6 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 from evla_jax.actions.names import NAMES, PAPER_NAMES  # noqa: E402  (no jax import)
 
 TABLES = ("iv", "iii", "thresholds", "quality")

@@ -13,7 +13,7 @@
              (what training did not use goes to the sweep);
   d bench    benchmarks/eval.py and benchmarks/sim.py, each a subprocess under --eval_s / --sim_s.
 
-  bash benchmarks/gpu_call_sim.sh                       # the GPU call (one H100; writes to $OUT)
+  bash benchmarks/gpu_run.sh pipeline                   # the GPU call (one H100; writes to $OUT)
   python benchmarks/gpu_sim_pipeline.py --platform cpu --variant debug --tasks open_drawer,close_drawer \
       --collect_envs 2 --collect_episodes 2 --train_steps 4 --sweep_per_cell 1 --sweep_max_steps 10 \
       --sweep_max_rounds 2 --out /tmp/pipe_out --work /tmp/pipe_work     # CPU rehearsal, tiny

@@ -31,8 +31,6 @@ import sys
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 BUDGET = {"render": 30, "ik": 10, "success": 10, "control": 10, "rollout": 160, "physics": 100}
 VARIANTS = ("base:", "cut:iterations=4,ls_iterations=4,substeps=12,contact=no_distractors",

@@ -40,7 +40,6 @@ import numpy as np  # noqa: E402
 from flax import nnx  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 
 from evla_jax.models.config import get_model_config  # noqa: E402
 from evla_jax.models.lora import merge_lora  # noqa: E402

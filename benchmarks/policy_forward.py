@@ -28,7 +28,6 @@ import jax
 import numpy as np
 from flax import nnx
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from evla_jax.models import vla
 from evla_jax.models.config import get_model_config

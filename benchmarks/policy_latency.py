@@ -1,7 +1,7 @@
 """One-chunk policy latency: our jitted forward + both heads + unnormalize + AdaHorizon in several
 serving layouts, against the PyTorch reference of the same architecture on the same random weights.
 
-  # one H100, several processes in one device call (benchmarks/gpu_call_latency2.sh):
+  # one H100, several processes in one device call (experiments/serving_layouts/gpu_call_latency2.sh):
   python benchmarks/policy_latency.py --size=7b --variants=fused,fused-nocb,int8,int8-nocb,int4 \
       --batches=1 --export-hf=/dev/shm/hf7b --parity-out=/dev/shm/p.npz --profile=$OUT
   python benchmarks/policy_latency.py --size=7b --torch-from=/dev/shm/hf7b --batches=1 \
@@ -54,7 +54,6 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 
 _FUSED = dict(unroll=True, fuse=True)
 VARIANTS = {

@@ -28,13 +28,11 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 
 GPU_7B = dict(fused_vs_torch_bf16=2.734e-2, torch_bf16_vs_fp32=2.100e-2, fused_vs_torch_fp32=2.094e-2)
 MATMUL_SPECS = ("int8", "int8g:128", "int8g:64", "int8g:32", "int4:0", "int4:128", "int4:64", "int4:32", "fp8w", "fp8")

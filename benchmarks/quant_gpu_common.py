@@ -19,7 +19,6 @@ import time
 import numpy as np
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
 
 PARITY_RNG = 100  # policy_latency.py's observation sets at batch 1: fake_obs(1, rng=100 + i), parity on i=0
 

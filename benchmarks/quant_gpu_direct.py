@@ -38,10 +38,8 @@ import gzip
 import hashlib
 import os
 import pstats
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks import quant_gpu_common as qc  # noqa: E402
 

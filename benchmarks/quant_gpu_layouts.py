@@ -26,12 +26,10 @@ from __future__ import annotations
 import argparse
 import gc
 import os
-import sys
 import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks import quant_gpu_common as qc  # noqa: E402
 

@@ -20,10 +20,8 @@ import argparse
 import gc
 import os
 import re
-import sys
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from benchmarks import quant_gpu_common as qc  # noqa: E402
 

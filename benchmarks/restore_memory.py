@@ -166,7 +166,6 @@ def main(argv=None) -> int:
     a = parse_args(argv)
     if a.platform == "cpu":
         os.environ["JAX_PLATFORMS"] = "cpu"
-    sys.path.insert(0, ROOT)
     if a.write_only:
         info = write_checkpoint(a.write_only, a.config_variant, a.size)
         with open(os.path.join(a.write_only, "benchmark_info.json"), "w") as f:

@@ -21,7 +21,9 @@ skipped), AdaHorizon's horizon counts from its arrival, the seam is cross-faded 
 
 The episode report adds the fraction of ticks with no new target, the duration in seconds,
 chunks accepted / dropped and the measured policy latency. Ticks are wall-clock periods, so
-the loop always runs in real time. This file knows nothing of how the policy, the camera or
+the loop always runs in real time. The camera, IK and send steps are ControlLoop's own
+(read_frame, solve, send: one core, the sync loop's), so the two loops differ only in when the
+policy is asked and what the queue is. This file knows nothing of how the policy, the camera or
 the arm are implemented.
 """
 
@@ -36,10 +38,9 @@ from typing import Optional
 
 import numpy as np
 
-from deploy import kinematics as K
-from deploy.arm import ArmCommand, LinkLost
-from deploy.camera import StaleFrameError, to_square
-from deploy.controller import ControlLoop, EpisodeReport, LoopConfig, _stats
+from deploy.arm import LinkLost
+from deploy.camera import to_square
+from deploy.controller import ControlLoop, EpisodeEnd, EpisodeReport, LoopConfig, Tally, _stats
 from deploy.safety import Clamped
 
 
@@ -154,16 +155,22 @@ class AsyncControlLoop(ControlLoop):
             return int(math.ceil(round(max(lat_hist[-cfg.latency_window:]) / per, 9)))
         q = aql.init(1, self.chunk_len, self.action_dim, lead=lead(), max_age=ticks(cfg.max_chunk_age_s),
                      fade_steps=cfg.fade_steps)
-        times = {"loop": [], "camera": [], "policy": [], "ik": [], "send": []}
-        clamps = {"workspace": 0, "joint_limit": 0, "joint_step": 0, "gripper": 0}
+        tally = Tally()
+        times = tally.times
         active = np.ones(1, bool)
         call: Optional[_Call] = None
-        calls = rejections = holds = ik_fail = idle = executed = old_chunks = 0
-        stale_since = None
+        idle = executed = old_chunks = 0
         reason, steps = "max_steps", 0
         self.policy.reset(new_task=True)
         t_begin = time.perf_counter()
         next_tick = t_begin
+
+        def drop_plan():  # the queue cleared; an answer in flight is for the dropped plan
+            nonlocal q
+            q = clear(q, active)
+            if call is not None:
+                call.discard = True
+
         while steps < cfg.max_steps:
             if self.stop():
                 reason = "stopped"
@@ -171,20 +178,8 @@ class AsyncControlLoop(ControlLoop):
             t0 = time.perf_counter()
             try:
                 # 2. camera
-                try:
-                    frame, _age = self.camera.read(max_age_s=cfg.camera_max_age_s)
-                    stale_since = None
-                except StaleFrameError as e:
-                    now = time.monotonic()
-                    stale_since = stale_since or now
-                    robot.hold(Clamped(refused=f"camera: {e}"))
-                    holds += 1
-                    q = clear(q, active)  # never act on a plan made before the camera went away
-                    if call is not None:
-                        call.discard = True
-                    if now - stale_since > cfg.camera_grace_s:
-                        reason = f"camera lost ({e})"
-                        break
+                frame = self.read_frame(tally, drop_plan)
+                if frame is None:
                     next_tick = self._sleep(next_tick, period)
                     continue
                 t1 = time.perf_counter()
@@ -210,7 +205,7 @@ class AsyncControlLoop(ControlLoop):
                         self.policy.snapshot(executed)
                     img = to_square(frame, self.policy.input_size)
                     call = _Call(self.policy, img, self.instruction, obs.get("proprio"), steps)
-                    calls += 1
+                    tally.calls += 1
                     q = request(q, active, np.int32(steps))
                 # 5. the next action, or a hold
                 q, action, fresh = pop(q, active)
@@ -219,38 +214,21 @@ class AsyncControlLoop(ControlLoop):
                 res, ws = None, False
                 if bool(fresh[0]):
                     executed += 1
-                    q_last = robot.last.joints
-                    target = K.action_target(action, K.fk(robot.chain, q_last), self.mode)
-                    target, ws = robot.safety.clip_target(target)
-                    res = self.ik.solve(target, q_last)
+                    res, ws = self.solve(action)
                 t3 = time.perf_counter()
                 if res is None:
                     idle += 1
                     sent = robot.hold(Clamped(refused="no new target (waiting for the policy)"))
-                elif not res.ok:
-                    rejections += 1
-                    ik_fail += 1
-                    sent = robot.hold(Clamped(workspace=ws, refused=f"IK rejected: {res.describe()}"))
-                    holds += 1
-                    q = clear(q, active)  # re-plan from a fresh frame
-                    if call is not None:
-                        call.discard = True
-                    if ik_fail >= cfg.max_ik_failures:
-                        reason = f"ik ({ik_fail} targets in a row unreachable, last {res.describe()})"
-                        break
                 else:
-                    ik_fail = 0
-                    sent = robot.send_action(ArmCommand(res.q, float(action[6]) if action.size > 6 else 1.0))
-                    if sent.clamped.refused:
-                        holds += 1
-                    clamps["workspace"] += int(ws)
+                    sent = self.send(action, res, ws, tally, drop_plan)
                 t4 = time.perf_counter()
+            except EpisodeEnd as e:
+                reason = str(e)
+                break
             except LinkLost as e:
                 reason = f"serial link lost ({e})"
                 break
-            for k, flag in (("joint_limit", sent.clamped.joint_limit), ("joint_step", sent.clamped.joint_step),
-                            ("gripper", sent.clamped.gripper)):
-                clamps[k] += int(bool(flag))
+            tally.count_clamps(sent)
             steps += 1
             times["camera"].append((t1 - t0) * 1e3)
             times["ik"].append((t3 - t2) * 1e3)
@@ -264,19 +242,13 @@ class AsyncControlLoop(ControlLoop):
                 self.log(f"step {steps:4d}  {steps / wall:5.1f} Hz  loop {times['loop'][-1]:6.1f} ms  "
                          f"policy {np.mean(times['policy'] or [0]):6.1f} ms/call  lead {int(q.lead[0])}  "
                          f"queue {int(q.qlen[0] - q.qpos[0])}  no target {idle}/{steps}")
-            if getattr(robot, "success", False):
-                reason = "success"
-                break
-            if getattr(robot, "done", False):
-                reason = "max_steps"
+            if self.finished():
+                reason = self.finished()
                 break
             next_tick = self._sleep(next_tick, period)
             tick_s.append(time.perf_counter() - t0)
         wall = time.perf_counter() - t_begin
-        success = getattr(robot, "success", None) if hasattr(robot, "env") else None
         return AsyncEpisodeReport(
-            steps=steps, reason=reason, success=success, hz=steps / max(wall, 1e-9),
-            timings={k: _stats(v) for k, v in times.items()}, policy_calls=calls, ik_rejections=rejections,
-            holds=holds, clamps=clamps, ticks_no_target=idle, duration_s=wall, chunks=int(q.chunks[0]),
-            dropped=int(q.dropped[0]) + old_chunks, skipped=int(q.skipped[0]), latency_ms=_stats(times["policy"]),
-            mode="sync" if cfg.sync else "async")
+            **tally.report(steps, reason, self.success(), wall), ticks_no_target=idle, duration_s=wall,
+            chunks=int(q.chunks[0]), dropped=int(q.dropped[0]) + old_chunks, skipped=int(q.skipped[0]),
+            latency_ms=_stats(times["policy"]), mode="sync" if cfg.sync else "async")

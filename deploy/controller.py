@@ -72,6 +72,36 @@ def _stats(xs) -> dict:
             "p95": float(np.percentile(a, 95)), "max": float(a.max())}
 
 
+class EpisodeEnd(Exception):
+    """Raised inside a tick by the shared steps below: the episode ends now, for this reason."""
+
+
+@dataclasses.dataclass
+class Tally:
+    """What a loop counts over an episode (both loops: ControlLoop, AsyncControlLoop)."""
+
+    times: dict = dataclasses.field(default_factory=lambda: {k: [] for k in ("loop", "camera", "policy", "ik",
+                                                                             "send")})
+    clamps: dict = dataclasses.field(default_factory=lambda: dict.fromkeys(("workspace", "joint_limit",
+                                                                           "joint_step", "gripper"), 0))
+    calls: int = 0
+    rejections: int = 0
+    holds: int = 0
+    ik_fail: int = 0
+    stale_since: Optional[float] = None
+
+    def count_clamps(self, sent) -> None:
+        for k, flag in (("joint_limit", sent.clamped.joint_limit), ("joint_step", sent.clamped.joint_step),
+                        ("gripper", sent.clamped.gripper)):
+            self.clamps[k] += int(bool(flag))
+
+    def report(self, steps: int, reason: str, success, wall: float) -> dict:
+        """EpisodeReport's fields."""
+        return dict(steps=steps, reason=reason, success=success, hz=steps / max(wall, 1e-9),
+                    timings={k: _stats(v) for k, v in self.times.items()}, policy_calls=self.calls,
+                    ik_rejections=self.rejections, holds=self.holds, clamps=self.clamps)
+
+
 class ControlLoop:
     def __init__(self, robot, camera, policy, ik, instruction: str, config: LoopConfig = LoopConfig(),
                  stop: Callable[[], bool] = lambda: False, log: Callable[[str], None] = print,
@@ -87,11 +117,9 @@ class ControlLoop:
     def run(self) -> EpisodeReport:
         cfg, robot = self.cfg, self.robot
         period = 1.0 / cfg.hz
-        times = {"loop": [], "camera": [], "policy": [], "ik": [], "send": []}
-        clamps = {"workspace": 0, "joint_limit": 0, "joint_step": 0, "gripper": 0}
+        tally = Tally()
+        times = tally.times
         queue: list[np.ndarray] = []
-        calls = rejections = holds = ik_fail = 0
-        stale_since = None
         reason, steps = "max_steps", 0
         self.policy.reset(new_task=True)
         t_begin = time.perf_counter()
@@ -103,18 +131,8 @@ class ControlLoop:
             t0 = time.perf_counter()
             try:
                 # 1. camera
-                try:
-                    frame, _age = self.camera.read(max_age_s=cfg.camera_max_age_s)
-                    stale_since = None
-                except StaleFrameError as e:
-                    now = time.monotonic()
-                    stale_since = stale_since or now
-                    robot.hold(Clamped(refused=f"camera: {e}"))
-                    holds += 1
-                    queue.clear()  # never act on a plan made before the camera went away
-                    if now - stale_since > cfg.camera_grace_s:
-                        reason = f"camera lost ({e})"
-                        break
+                frame = self.read_frame(tally, queue.clear)  # never act on a plan made before the camera went away
+                if frame is None:
                     next_tick = self._sleep(next_tick, period)
                     continue
                 t1 = time.perf_counter()
@@ -124,42 +142,26 @@ class ControlLoop:
                     obs = robot.get_observation()
                     img = to_square(frame, self.policy.input_size)
                     ps, n_alive = self._infer(img, obs.get("proprio"))
-                    holds += n_alive
-                    calls += 1
+                    tally.holds += n_alive
+                    tally.calls += 1
                     policy_ms = ps.timing.get("total_ms", (time.perf_counter() - t1) * 1e3)
                     queue = [np.asarray(a) for a in ps.actions[:max(int(ps.horizon), 1)]]
                     self.last_policy_step = ps
                 action = queue.pop(0)
                 t2 = time.perf_counter()
                 # 3-4. target and IK
-                q_last = robot.last.joints
-                target = K.action_target(action, K.fk(robot.chain, q_last), self.mode)
-                target, ws = robot.safety.clip_target(target)
-                res = self.ik.solve(target, q_last)
+                res, ws = self.solve(action)
                 t3 = time.perf_counter()
                 # 5. the arm
-                if not res.ok:
-                    rejections += 1
-                    ik_fail += 1
-                    sent = robot.hold(Clamped(workspace=ws, refused=f"IK rejected: {res.describe()}"))
-                    holds += 1
-                    queue.clear()
-                    if ik_fail >= cfg.max_ik_failures:
-                        reason = f"ik ({ik_fail} targets in a row unreachable, last {res.describe()})"
-                        break
-                else:
-                    ik_fail = 0
-                    sent = robot.send_action(ArmCommand(res.q, float(action[6]) if action.size > 6 else 1.0))
-                    if sent.clamped.refused:
-                        holds += 1
-                    clamps["workspace"] += int(ws)
+                sent = self.send(action, res, ws, tally, queue.clear)
                 t4 = time.perf_counter()
+            except EpisodeEnd as e:
+                reason = str(e)
+                break
             except LinkLost as e:
                 reason = f"serial link lost ({e})"
                 break
-            for k, flag in (("joint_limit", sent.clamped.joint_limit), ("joint_step", sent.clamped.joint_step),
-                            ("gripper", sent.clamped.gripper)):
-                clamps[k] += int(bool(flag))
+            tally.count_clamps(sent)
             steps += 1
             times["camera"].append((t1 - t0) * 1e3)
             times["ik"].append((t3 - t2) * 1e3)
@@ -173,20 +175,72 @@ class ControlLoop:
                 wall = time.perf_counter() - t_begin
                 self.log(f"step {steps:4d}  {steps / wall:5.1f} Hz  loop {times['loop'][-1]:6.1f} ms  "
                          f"policy {np.mean(times['policy'] or [0]):6.1f} ms/call  ik {times['ik'][-1]:5.1f} ms  "
-                         f"send {times['send'][-1]:5.1f} ms  queue {len(queue)}  holds {holds}")
-            if getattr(robot, "success", False):
-                reason = "success"
-                break
-            if getattr(robot, "done", False):
-                reason = "max_steps"
+                         f"send {times['send'][-1]:5.1f} ms  queue {len(queue)}  holds {tally.holds}")
+            if self.finished():
+                reason = self.finished()
                 break
             if cfg.realtime:
                 next_tick = self._sleep(next_tick, period)
-        wall = time.perf_counter() - t_begin
-        success = getattr(robot, "success", None) if hasattr(robot, "env") else None
-        return EpisodeReport(steps=steps, reason=reason, success=success, hz=steps / max(wall, 1e-9),
-                             timings={k: _stats(v) for k, v in times.items()}, policy_calls=calls,
-                             ik_rejections=rejections, holds=holds, clamps=clamps)
+        return EpisodeReport(**tally.report(steps, reason, self.success(), time.perf_counter() - t_begin))
+
+    # -- the steps both loops share (AsyncControlLoop runs them too) ----------------------------
+
+    def read_frame(self, tally: Tally, drop_plan: Callable[[], None]):
+        """The camera's newest frame; None when it is stale: the arm holds and `drop_plan()` runs
+        (never act on a plan made before the camera went away); EpisodeEnd once it has been stale
+        for longer than camera_grace_s."""
+        try:
+            frame, _age = self.camera.read(max_age_s=self.cfg.camera_max_age_s)
+            tally.stale_since = None
+            return frame
+        except StaleFrameError as e:
+            now = time.monotonic()
+            tally.stale_since = tally.stale_since or now
+            self.robot.hold(Clamped(refused=f"camera: {e}"))
+            tally.holds += 1
+            drop_plan()
+            if now - tally.stale_since > self.cfg.camera_grace_s:
+                raise EpisodeEnd(f"camera lost ({e})") from None
+            return None
+
+    def solve(self, action):
+        """(IK result, workspace clipped?) of `action`: its end-effector target from the last
+        command (delta or absolute), clipped into the workspace box, IK warm-started there."""
+        q_last = self.robot.last.joints
+        target = K.action_target(action, K.fk(self.robot.chain, q_last), self.mode)
+        target, ws = self.robot.safety.clip_target(target)
+        return self.ik.solve(target, q_last), ws
+
+    def send(self, action, res, ws, tally: Tally, drop_plan: Callable[[], None]):
+        """The solved target to the arm; a rejected IK solution holds it and drops the plan
+        (re-plan from a fresh frame), EpisodeEnd after max_ik_failures in a row."""
+        if not res.ok:
+            tally.rejections += 1
+            tally.ik_fail += 1
+            sent = self.robot.hold(Clamped(workspace=ws, refused=f"IK rejected: {res.describe()}"))
+            tally.holds += 1
+            drop_plan()
+            if tally.ik_fail >= self.cfg.max_ik_failures:
+                raise EpisodeEnd(f"ik ({tally.ik_fail} targets in a row unreachable, last {res.describe()})")
+            return sent
+        tally.ik_fail = 0
+        sent = self.robot.send_action(ArmCommand(res.q, float(action[6]) if action.size > 6 else 1.0))
+        if sent.clamped.refused:
+            tally.holds += 1
+        tally.clamps["workspace"] += int(ws)
+        return sent
+
+    def finished(self) -> Optional[str]:
+        """"success" / "max_steps" when the (simulated) arm says the episode is over, else None."""
+        if getattr(self.robot, "success", False):
+            return "success"
+        if getattr(self.robot, "done", False):
+            return "max_steps"
+        return None
+
+    def success(self) -> Optional[bool]:
+        """The simulator's task predicate; None on the real arm."""
+        return getattr(self.robot, "success", None) if hasattr(self.robot, "env") else None
 
     def _infer(self, image, proprio):
         """policy.infer; on an arm with a watchdog (`keepalive_s`, the serial arm: the firmware

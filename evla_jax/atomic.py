@@ -10,12 +10,16 @@ Replacing a folder (`--overwrite`) goes through `check_replace` (before any work
 folder this project did not write, so a user's files are never deleted) and `swap_in` (the one
 folder swap: old folder aside, new one renamed in, old one removed). A writer says which folders
 are its own with a predicate or the marker file it leaves (`write_marker`, MARKER).
+`new_folder(final, owned)` is the whole pattern (stale siblings removed, a fresh temporary folder
+yielded, swapped in when the block ends, removed when it raises): export.py, weights/checkpoint.py
+and weights/export_hf.py write through it. One file: `write_file(path, fn)`, `write_json_atomic`.
 
 This module must not know what is inside the folders beyond the marker a writer names.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -128,6 +132,41 @@ def swap_in(tmp: str, final: str, owned: Optional[Callable[[str], bool]] = None,
     else:
         os.rename(tmp, final)
     return final
+
+
+@contextlib.contextmanager
+def new_folder(final: str, owned: Optional[Callable[[str], bool]] = None, *, what: str = "folder",
+               flag: str = "--out"):
+    """`with new_folder(out) as tmp:` write the folder's files into `tmp`; when the block ends it
+    becomes `final` in one swap (swap_in, with `owned` checked again); when the block raises, `tmp`
+    is removed and `final` is left as it was. Folders a killed writer of `final` left are removed
+    first. (check_replace before any work is the caller's: it knows the flag to name.)"""
+    final = os.path.abspath(final)
+    os.makedirs(os.path.dirname(final), exist_ok=True)
+    remove_stale(final)
+    tmp = tmp_sibling(final)
+    os.makedirs(tmp)
+    try:
+        yield tmp
+        swap_in(tmp, final, owned, what=what, flag=flag)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def write_json_atomic(path: str, obj) -> None:
+    """`obj` as JSON (indent 2, a final newline) at `path`, whole or not at all: written to
+    `<path>.tmp-<pid>`, then renamed (a writer killed mid-write leaves only that file, which
+    checkpoints._remove_stale_json_tmp recognizes by its pid)."""
+    tmp = f"{path}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def write_file(path: str, write: Callable[[str], None]) -> str:

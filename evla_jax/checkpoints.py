@@ -38,6 +38,8 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
+from evla_jax.atomic import write_json_atomic  # noqa: F401  (also for callers of the old name here)
+
 ITEMS = ("state", "config", "dataset_statistics", "data", "example_batch")
 
 
@@ -237,15 +239,6 @@ def _remove_stale_json_tmp(directory: str) -> None:
             os.remove(os.path.join(directory, name))
         except PermissionError:
             pass
-
-
-def write_json_atomic(path: str, obj: Any) -> None:
-    """`obj` as JSON at `path`, whole or not at all: written to `<path>.tmp-<pid>`, then renamed
-    (a writer killed mid-write leaves only the tmp file, which _remove_stale_json_tmp knows)."""
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2)
-    os.replace(tmp, path)
 
 
 # ----------------------------------------------------------------------------- a policy's weights

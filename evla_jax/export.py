@@ -28,7 +28,7 @@ Serving layout (--serving-layout, default "auto"): the weights and program of th
 artifact serves (models/inference.py: fused = LoRA merged, layers unrolled, q|k|v and gate|up fused,
 bf16; int8 / int4 = fused + weight-only int8 / int4 decoder GEMMs; fp8 = fused + e4m3 decoder GEMMs;
 as_trained = the training layout). "auto" applies evla_jax/serving.py's rule: the fastest layout of
-the measured table (benchmarks/results/serving_layouts.json, or --serving-table) whose accuracy
+the measured table (evla_jax/serving_layouts.json, package data, or --serving-table) whose accuracy
 against PyTorch bf16 meets the bar (KL over bins <= 1e-3, discrete ids equal, continuous rel. error
 <= 3e-2), for this model size; with no table, or no row for the size, or none within the bar:
 "fused". The manifest records the layout, the rule and the row it came from (model.serving_layout,
@@ -37,14 +37,15 @@ dtypes; export_runtime.decode_param restores them, manifest params.encoding name
 
 `export_policy(...)` is the core the CLI wraps; tests call it with a model built in the test.
 Loading needs jax only (export_runtime.py); this file imports the model and, for --checkpoint,
-checkpoints.restore_policy (weights only: no optimizer, nothing else from training).
+trained_policy.create_trained_policy (the one constructor evaluation uses too: weights only, the
+same dataset, crop and action-mode rules, the transform of transforms.py traced into the program).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
-import hashlib
 import json
 import os
 import shutil
@@ -62,6 +63,7 @@ import numpy as np
 
 from evla_jax import atomic, serving
 from evla_jax.actions import tokenizer as tok_lib
+from evla_jax.export_runtime import sha256_file
 
 FORMAT_VERSION = 1
 STEP_FILE = "policy_step.jaxexport"
@@ -76,22 +78,18 @@ PLATFORMS = ("cpu", "cuda")
 # ----------------------------------------------------------------------------- statistics
 
 
-def select_statistics(statistics: Mapping, dataset: Optional[str] = None) -> tuple[str, dict]:
-    """(name, entry) of one dataset in OpenVLA's dataset_statistics layout {name: {"action": ...}}."""
+def select_statistics(statistics: Mapping, dataset: Optional[str] = None,
+                      config: Optional[Mapping] = None) -> tuple[str, dict]:
+    """(name, entry) of one dataset in OpenVLA's dataset_statistics layout {name: {"action": ...}},
+    chosen by trained_policy.choose_dataset (given; else the run config's first; else the only one)."""
+    from evla_jax.trained_policy import choose_dataset
+
     if not isinstance(statistics, Mapping) or not statistics:
         raise ValueError("dataset statistics are empty: the checkpoint must hold the statistics its "
                          "actions were normalized with (dataset_statistics.json)")
     if "action" in statistics:  # a bare entry
         return dataset or "dataset", dict(statistics)
-    if dataset is None:
-        if len(statistics) != 1:
-            raise ValueError(f"the statistics hold datasets {sorted(statistics)}: pass --dataset=NAME "
-                             f"(OpenVLA's unnorm_key) to choose the one to unnormalize with")
-        dataset = next(iter(statistics))
-    if dataset not in statistics:
-        raise KeyError(f"no statistics for dataset {dataset!r}; the checkpoint's statistics hold "
-                       f"{sorted(statistics)}: pass --dataset=one of those, or export a checkpoint "
-                       f"trained on {dataset!r}")
+    dataset = choose_dataset(statistics, dataset, config)
     entry = statistics[dataset]
     if "action" not in entry or not {"q01", "q99"} <= set(entry["action"]):
         raise KeyError(f"statistics of {dataset!r} lack action q01/q99 (OpenVLA's BOUNDS_Q99 layout)")
@@ -140,10 +138,9 @@ def build_policy_fns(graphdef, params, model_config, entry: dict, ensembler, inp
     from flax import nnx
 
     from evla_jax.actions.ensemblers import ChunkPrediction
-    from evla_jax.actions.normalize import default_mask, normalize, unnormalize
-    from evla_jax.data import augment
+    from evla_jax.actions.normalize import default_mask
     from evla_jax.models import inference, vla
-    from evla_jax.types import Observation
+    from evla_jax.transforms import inference_observation
 
     if serving_layout not in serving.EXPORTABLE:
         raise ValueError(f"serving_layout={serving_layout!r}; use one of {SERVING_LAYOUTS}")
@@ -158,32 +155,26 @@ def build_policy_fns(graphdef, params, model_config, entry: dict, ensembler, inp
         cfg, graphdef, params = inference.to_serving_layout(cfg, params, serving_layout)
     names, leaves, treedef = _flatten_params(params)
     a_q01, a_q99, a_mask = _stat_arrays(entry, "action", cfg.action_dim, default_mask(cfg.action_dim))
+    stats = {}
     if cfg.use_proprio:
         if "proprio" not in entry:
             raise KeyError("the model uses proprio but the statistics have no 'proprio' entry")
-        p_q01, p_q99, p_mask = _stat_arrays(entry, "proprio", cfg.proprio_dim, np.ones(cfg.proprio_dim, bool))
+        stats["p_q01"], stats["p_q99"], stats["p_mask"] = _stat_arrays(entry, "proprio", cfg.proprio_dim,
+                                                                       np.ones(cfg.proprio_dim, bool))
     ens_treedef = jax.tree_util.tree_structure(ensembler.init(1))
-
-    def images(x):
-        x = augment.resize_like_loader(x, cfg.image_size)
-        return augment.center_crop(x, center_crop_scale)  # float32 [0, 1]
 
     def step(param_leaves, ens_leaves, inputs):
         state = jax.tree_util.tree_unflatten(treedef, param_leaves)
         ens_state = jax.tree_util.tree_unflatten(ens_treedef, ens_leaves)
         ens_state = ensembler.reset_task(ens_state, inputs["new_task"])
         ens_state = ensembler.reset(ens_state, inputs["reset"] | inputs["new_task"])
-        obs = Observation(
-            image=images(inputs["image"]), tokens=inputs["tokens"], token_mask=inputs["token_mask"],
-            action_start=inputs["action_start"],
-            wrist_image=images(inputs["wrist_image"]) if cfg.use_wrist else None,
-            proprio=normalize(inputs["proprio"], p_q01, p_q99, p_mask) if cfg.use_proprio else None,
-        )
+        obs = inference_observation(  # the evaluator's transform (transforms.py), traced into the artifact
+            inputs, (inputs["tokens"], inputs["token_mask"], inputs["action_start"]), stats,
+            image_size=cfg.image_size, crop_scale=center_crop_scale, use_proprio=cfg.use_proprio,
+            use_wrist=cfg.use_wrist)
         out = vla.predict(graphdef, state, obs)
-        pred = ChunkPrediction(
-            cont=unnormalize(out.cont_actions.astype(jnp.float32), a_q01, a_q99, a_mask),
-            disc=unnormalize(out.disc_actions.astype(jnp.float32), a_q01, a_q99, a_mask),
-            confidence=out.disc_confidence.astype(jnp.float32))
+        pred = ChunkPrediction.from_policy_output(out, a_q01, a_q99, a_mask)
+        pred = dataclasses.replace(pred, confidence=pred.confidence.astype(jnp.float32))
         ens_state, eo = ensembler.step(ens_state, pred, inputs["query"])
         outputs = dict(actions=eo.actions.astype(jnp.float32), horizon=eo.horizon.astype(jnp.int32),
                        mad=eo.mad.astype(jnp.float32), cont=pred.cont, disc=pred.disc,
@@ -218,14 +209,6 @@ def _aval_json(tree) -> dict:
 
 
 # ----------------------------------------------------------------------------- files
-
-
-def _sha256(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _versions() -> dict:
@@ -292,24 +275,17 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
     check_out(out_dir, overwrite)  # before any work; --overwrite replaces only an export
     if not 0.0 < center_crop_scale <= 1.0:
         raise ValueError(f"center_crop_scale={center_crop_scale} must be in (0, 1] (0.9: OpenVLA's eval crop)")
-    dataset, entry = select_statistics(statistics, dataset)
-    if action_mode is None:
-        try:
-            from evla_jax.data.datasets import get_spec
+    from evla_jax.trained_policy import action_mode_of
 
-            action_mode = get_spec(dataset).action_mode
-        except KeyError:
-            raise ValueError(f"dataset {dataset!r} has no registered DatasetSpec: pass action_mode="
-                             f"'delta' or 'absolute' (--action-mode)") from None
-    if action_mode not in ("delta", "absolute"):
-        raise ValueError(f"action_mode={action_mode!r}: use 'delta' or 'absolute'")
+    dataset, entry = select_statistics(statistics, dataset)
+    action_mode = action_mode_of(dataset, action_mode)  # the trained-policy constructor's rule
     # any registered ensembler by name (actions/registry.py); the variants that judge the heads in
     # normalized units get this dataset's q01 / q99, and the manifest keeps the full config
     # (statistics and calibrated thresholds included), from which registry.build rebuilds it
     a_q01, a_q99, _ = _stat_arrays(entry, "action", model_config.action_dim,
                                    [True] * (model_config.action_dim - 1) + [False])
-    ens, ens_cfg = registry.build(ensembler, ensembler_config or {}, chunk_len=model_config.chunk_len,
-                                  action_dim=model_config.action_dim, q01=a_q01, q99=a_q99)
+    make = registry.factory(model_config.chunk_len, model_config.action_dim, a_q01, a_q99)
+    ens, ens_cfg = make({**(ensembler_config or {}), "name": ensembler})
     ens_cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in ens_cfg.items() if k != "name"}
     S = int(input_image_size or model_config.image_size)
     if serving_layout == "auto" and _existing_layout(model_config):
@@ -327,12 +303,7 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
     step_exp = jexport.export(jax.jit(step), platforms=list(platforms))(p_spec, e_spec, in_spec)
     init_exp = jexport.export(jax.jit(init), platforms=list(platforms))(jax.ShapeDtypeStruct((b,), jnp.bool_))
 
-    parent = os.path.dirname(out_dir)
-    os.makedirs(parent, exist_ok=True)
-    atomic.remove_stale(out_dir)  # what a killed export left: the rerun starts clean
-    tmp = atomic.tmp_sibling(out_dir)
-    os.makedirs(tmp)
-    try:
+    with atomic.new_folder(out_dir, is_export, what="policy export") as tmp:  # overwrite: only an export
         with open(os.path.join(tmp, STEP_FILE), "wb") as f:
             f.write(step_exp.serialize())
         with open(os.path.join(tmp, INIT_FILE), "wb") as f:
@@ -388,13 +359,9 @@ def export_policy(graphdef, params, model_config, statistics: Mapping, tokenizer
         }
         for fname in sorted(os.listdir(tmp)):
             p = os.path.join(tmp, fname)
-            manifest["files"][fname] = {"sha256": _sha256(p), "bytes": os.path.getsize(p)}
+            manifest["files"][fname] = {"sha256": sha256_file(p), "bytes": os.path.getsize(p)}
         with open(os.path.join(tmp, MANIFEST_FILE), "w") as f:
             json.dump(manifest, f, indent=2)
-        atomic.swap_in(tmp, out_dir, is_export, what="policy export")  # overwrite: only an export
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out_dir
 
 
@@ -422,7 +389,7 @@ def main(argv=None) -> int:
                         "(see the module docstring); fused (bf16), int8 / int4 (weight-only decoder, "
                         "for small cards), fp8, as_trained")
     p.add_argument("--serving-table", default=None,
-                   help="the measured table 'auto' reads (default: benchmarks/results/serving_layouts.json)")
+                   help="the measured table 'auto' reads (default: evla_jax/serving_layouts.json, package data)")
     p.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors (or EVLA_DEBUG=1)")
     a = p.parse_args(argv)
     ens_cfg = parse_ensembler_config(a.ensembler_config)  # bad input said before the restore
@@ -430,28 +397,21 @@ def main(argv=None) -> int:
     if not os.path.isdir(a.checkpoint):
         raise ValueError(f"--checkpoint={a.checkpoint}: no such folder; pass a run's workdir (train.py's "
                          f"--config.workdir, e.g. runs/sim_cpu) or its checkpoints/ folder")
-    from evla_jax.checkpoints import restore_policy
+    from evla_jax.trained_policy import create_trained_policy
 
-    mcfg, graphdef, params, meta = restore_policy(a.checkpoint, a.step)  # weights only, one device
-    cfg = meta["config"]
-    crop = a.center_crop
-    if crop is None:
-        crop = 0.9 if cfg.get("data", {}).get("augment", False) else 1.0
-    tokenizer = a.tokenizer or cfg.get("model", {}).get("tokenizer")
-    ensembler = a.ensembler or (cfg.get("eval") or {}).get("ensembler") or "adahorizon"
-    out = export_policy(graphdef, params, mcfg, meta["dataset_statistics"], tokenizer, a.out,
-                        ensembler=ensembler, ensembler_config=ens_cfg,
-                        dataset=a.dataset, action_mode=a.action_mode, input_image_size=a.input_size,
-                        center_crop_scale=crop, platforms=tuple(a.platforms.split(",")),
-                        overwrite=a.overwrite, serving_layout=a.serving_layout,
-                        serving_table=a.serving_table,
-                        source={"checkpoint": meta["directory"], "step": meta["step"]})
+    tp = create_trained_policy(a.checkpoint, a.step, dataset=a.dataset)  # weights only, one device
+    out = export_policy(tp.graphdef, tp.params, tp.model_config, tp.statistics_table, a.tokenizer or tp.tokenizer_name,
+                        a.out, ensembler=a.ensembler or tp.default_ensembler(), ensembler_config=ens_cfg,
+                        dataset=tp.dataset, action_mode=a.action_mode, input_image_size=a.input_size,
+                        center_crop_scale=tp.crop_scale if a.center_crop is None else a.center_crop,
+                        platforms=tuple(a.platforms.split(",")), overwrite=a.overwrite,
+                        serving_layout=a.serving_layout, serving_table=a.serving_table, source=tp.source)
     layout = ""
     if os.path.isfile(os.path.join(out, MANIFEST_FILE)):
         with open(os.path.join(out, MANIFEST_FILE)) as f:
             m = json.load(f)["model"]
         layout = f" (serving layout {m['serving_layout']}: {m['serving_choice'].get('reason', 'chosen')})"
-    print(f"exported step {meta['step']} of {meta['directory']} to {out}{layout}")
+    print(f"exported step {tp.step} of {tp.directory} to {out}{layout}")
     return 0
 
 

@@ -93,7 +93,8 @@ def decode_param(stored: np.ndarray, encoding: Optional[str], shape, dtype) -> n
                       f"evla_jax; re-export it with this one")
 
 
-def _sha256(path: str) -> str:
+def sha256_file(path: str) -> str:
+    """The hex sha256 of a file (the manifest's check of every file export.py writes)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -211,7 +212,7 @@ class ExportedPolicy:
             fp = os.path.join(directory, fname)
             if not os.path.isfile(fp):
                 raise ExportError(f"{directory}: {fname} is missing; copy the whole folder or re-export")
-            if verify and (os.path.getsize(fp) != info["bytes"] or _sha256(fp) != info["sha256"]):
+            if verify and (os.path.getsize(fp) != info["bytes"] or sha256_file(fp) != info["sha256"]):
                 raise ExportError(f"{directory}: {fname} does not match its sha256 in the manifest "
                                   f"(truncated or modified copy?); copy it again or re-export")
         backend = jax.default_backend()

@@ -60,8 +60,8 @@ def _device_batch(images, wrist, actions, proprio, ds_idx, rng, st, *, size, cfg
     k_img, k_wrist = jax.random.split(rng)
 
     def image_path(x, key):
-        x = aug.resize_like_loader(x, size)
-        return aug.augment(x, key, cfg) if cfg is not None else aug.center_crop(x, scale)
+        return aug.augment(aug.resize_like_loader(x, size), key, cfg) if cfg is not None else \
+            inference_images(x, size, scale)
 
     out = {"image": image_path(images, k_img)}
     out["wrist_image"] = image_path(wrist, k_wrist) if use_wrist else None
@@ -89,9 +89,40 @@ def proprio_noise_stds(std: float, dims: str = "") -> Union[float, Tuple[float, 
     return tuple(float(std) if n in names else 0.0 for n in PROPRIO_NAMES)
 
 
-@functools.partial(jax.jit, static_argnames=("size", "scale"))
-def _inference_images(images, *, size, scale):
-    return aug.center_crop(aug.resize_like_loader(images, size), scale)
+# ----------------------------------------------------------------------------- the inference transform
+# (pure and traceable: the evaluator's VLAPolicy, the exported program and PolicyTransform.inference_obs
+# all run these, so what a restored policy sees is written once)
+
+def inference_images(images, size: int, crop_scale: float):
+    """Camera frames uint8 "B H W 3" (any size) -> float32 [0, 1] "B size size 3": the loader's
+    resize, then the eval centre crop of `crop_scale` of the area (1.0: none)."""
+    return aug.center_crop(aug.resize_like_loader(images, size), crop_scale)
+
+
+def statistics_arrays(statistics: DatasetStatistics) -> dict:
+    """One dataset's statistics as the float32 / bool arrays inference_observation and
+    unnormalization take: a_q01, a_q99, a_mask (actions), p_q01, p_q99, p_mask (proprio)."""
+    a, p = statistics.action, statistics.proprio
+    f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    return {"a_q01": f(a.q01), "a_q99": f(a.q99), "a_mask": jnp.asarray(a.mask), "p_q01": f(p.q01),
+            "p_q99": f(p.q99), "p_mask": jnp.asarray(p.mask)}
+
+
+def inference_observation(obs: dict, tokens, stats: dict, *, image_size: int, crop_scale: float,
+                          use_proprio: bool, use_wrist: bool) -> Observation:
+    """Raw observations {"image", "wrist_image", "proprio" (UNnormalized)} and the prompt's
+    (tokens, token_mask, action_start) -> the model's Observation, with `stats`'
+    p_q01 / p_q99 / p_mask (statistics_arrays) for the BOUNDS_Q99 proprio normalization."""
+    if obs.get("image") is None:
+        raise ValueError("the VLA needs camera images: render the env (needs_images=True)")
+    prep = lambda im: inference_images(im, image_size, crop_scale)  # noqa: E731
+    proprio = normalize(obs["proprio"], stats["p_q01"], stats["p_q99"], stats["p_mask"]) if use_proprio else None
+    tok, mask, start = tokens
+    return Observation(image=prep(obs["image"]), tokens=tok, token_mask=mask, action_start=start,
+                       wrist_image=prep(obs["wrist_image"]) if use_wrist else None, proprio=proprio)
+
+
+_inference_images = jax.jit(inference_images, static_argnames=("size", "crop_scale"))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -254,7 +285,7 @@ class PolicyTransform:
         images = np.asarray(images) if not isinstance(images, jax.Array) else images
         if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
             raise ValueError(f"{what} must be uint8 'B H W 3', got {images.dtype} {images.shape}")
-        return _inference_images(images, size=self.image_size, scale=self.eval_crop_scale)
+        return _inference_images(images, size=self.image_size, crop_scale=self.eval_crop_scale)
 
     def inference_obs(self, images, instructions: Sequence[str], proprio=None, wrist_images=None,
                       dataset: Union[int, str] = 0) -> Observation:

@@ -200,7 +200,7 @@ def test_export_refuses_bad_requests_and_writes_atomically(model, exported, tmp_
         E.export_policy(graphdef, state, cfg, {"mystery": _stats()[DATASET]}, None, str(tmp_path / "x"))
     with pytest.raises(ValueError, match="serving layout"):
         E.export_policy(graphdef, state, cfg, _stats(), None, str(tmp_path / "x"), serving_layout="int3")
-    monkeypatch.setattr(E, "_sha256", lambda p: (_ for _ in ()).throw(OSError("disk full")))
+    monkeypatch.setattr(E, "sha256_file", lambda p: (_ for _ in ()).throw(OSError("disk full")))
     target = tmp_path / "atomic"
     with pytest.raises(OSError, match="disk full"):
         E.export_policy(graphdef, state, cfg, _stats(), None, str(target), platforms=("cpu",))
@@ -320,11 +320,13 @@ def _export_cli_with_stubs(monkeypatch, tmp_path, config: dict, flag: list):
 
 
 @pytest.mark.parametrize("augment,flag,want", [(True, [], 0.9), (False, [], 1.0), (True, ["--center-crop", "0.8"], 0.8),
-                                               (None, [], 1.0)])
+                                               (None, [], 0.9)])
 def test_cli_crop_default_follows_the_run(monkeypatch, tmp_path, augment, flag, want):
     """CI's slice of the slow test above: `python -m evla_jax.export` crops 0.9 of the area when the
-    run trained with crop augmentation (config data.augment), 1.0 when it did not (or never said),
-    and --center-crop overrides both. The checkpoint and the export itself are stubbed."""
+    run trained with crop augmentation (config data.augment), 1.0 when it did not, and
+    --center-crop overrides both. A config that never says is read as configs/common.py's default
+    (augment=True), the evaluator's rule too (trained_policy.trained_with_crop: one rule since issue
+    42; export used to read it as False). The checkpoint and the export itself are stubbed."""
     config = {"model": {"tokenizer": None}, "data": {} if augment is None else {"augment": augment}}
     args, kw = _export_cli_with_stubs(monkeypatch, tmp_path, config, flag)
     assert kw["center_crop_scale"] == want and kw["source"] == {"checkpoint": "/run/checkpoints", "step": 7}

@@ -4,6 +4,7 @@ and the arrows of the layering (docs/architecture.md):
 
     recipes            train_from_config: wires every stage below (nothing below imports it)
     training  evaluation  export  weights  deploy  sim  data   the stages
+    trained_policy     the one trained-policy constructor (evaluation, export, weights use it)
     transforms  checkpoints  serving  atomic  actions  models  the shared layers
 
 models import no data / training / sim / deploy / evaluation / recipes / weights / export;
@@ -25,7 +26,7 @@ TOPS = ("evla_jax", "deploy", "configs")
 
 _STAGES_AND_BELOW = ("evla_jax.training", "evla_jax.evaluation", "evla_jax.export", "evla_jax.export_runtime",
                      "evla_jax.weights", "evla_jax.sim", "evla_jax.data", "evla_jax.transforms",
-                     "evla_jax.checkpoints", "evla_jax.serving", "evla_jax.atomic", "evla_jax.actions",
+                     "evla_jax.checkpoints", "evla_jax.trained_policy", "evla_jax.serving", "evla_jax.atomic", "evla_jax.actions",
                      "evla_jax.models", "evla_jax.types", "evla_jax.cli", "evla_jax.jax_cache")
 # (modules starting with any of these, may import nothing starting with any of those)
 RULES = (
@@ -37,7 +38,9 @@ RULES = (
     (("evla_jax.evaluation", "evla_jax.export", "evla_jax.export_runtime", "evla_jax.weights"),
      ("evla_jax.training",)),
     (("evla_jax.checkpoints",), ("evla_jax.training", "evla_jax.evaluation", "evla_jax.export",
-                                 "evla_jax.weights", "evla_jax.sim", "evla_jax.data")),
+                                 "evla_jax.weights", "evla_jax.sim", "evla_jax.data", "evla_jax.trained_policy")),
+    (("evla_jax.trained_policy",), ("evla_jax.training", "evla_jax.evaluation", "evla_jax.export",
+                                    "evla_jax.weights", "evla_jax.sim")),
     (("evla_jax.training",), ("evla_jax.evaluation", "evla_jax.weights", "evla_jax.export")),
     (("evla_jax.sim",), ("evla_jax.models", "evla_jax.training", "evla_jax.evaluation")),
     (("evla_jax.actions",), ("evla_jax.models", "evla_jax.data", "evla_jax.training", "evla_jax.evaluation")),
@@ -151,7 +154,8 @@ def test_the_reader_sees_lazy_and_relative_imports_and_the_checks_can_fail(tmp_p
 
 
 def test_the_reader_sees_the_real_lazy_imports(graph):
-    assert "evla_jax.checkpoints" in graph["evla_jax.evaluation.policy"]  # inside a function
+    assert "evla_jax.checkpoints" in graph["evla_jax.trained_policy"]  # inside a function
+    assert "evla_jax.trained_policy" in graph["evla_jax.evaluation.policy"]
     assert "evla_jax.evaluation.rollout" in graph["evla_jax.evaluation.sweep"]
     assert "evla_jax.training.trainer" in graph["evla_jax.recipes.pipeline"]
 

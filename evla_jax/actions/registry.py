@@ -8,6 +8,9 @@ make_ functions.
   build(name, options, chunk_len=, action_dim=, q01=, q99=) -> (Ensembler, full config dict)
                  fills the dataset statistics of the variants that need them; the dict
                  {"name", **options} rebuilds the same ensembler (what a manifest stores)
+  factory(chunk_len, action_dim, q01=, q99=) -> make(spec) -> (Ensembler, config dict)
+                 build() bound to one model's sizes and statistics: what every caller that runs
+                 a policy uses, so a chunk length other than 8 never meets the defaults
   parse_spec("adahorizon_norm:source=cont:threshold=0.1") -> {"name": ..., **options}
   label(name, options)                  a table's name for a configured ensembler
 
@@ -117,6 +120,27 @@ def build(name: str, options: Mapping | None = None, *, chunk_len: int | None = 
     sizes = {k: v for k, v in (("chunk_len", chunk_len), ("action_dim", action_dim)) if v is not None}
     ens = get_ensembler(name, **sizes, **opts)
     return ens, {"name": name, **opts}
+
+
+def factory(chunk_len: int, action_dim: int, q01=None, q99=None) -> Callable:
+    """make(spec) -> (Ensembler, {"name", **options}) for a model of chunk length `chunk_len` and
+    `action_dim` action dims (its dataset's q01 / q99 for the variants that need them). `spec`: a
+    name, "name:key=value..." (parse_spec), or {"name": ..., **options}."""
+    sizes = dict(chunk_len=int(chunk_len), action_dim=int(action_dim))
+
+    def make(spec) -> tuple[E.Ensembler, dict]:
+        cfg = parse_spec(spec) if isinstance(spec, str) else dict(spec)
+        if "name" not in cfg:
+            raise ValueError(f"ensembler config {cfg} has no 'name'; one of {', '.join(NAMES)}")
+        name = cfg.pop("name")
+        given = {k: cfg.pop(k) for k in SIZE_KEYS if k in cfg}
+        for k, v in given.items():
+            if int(v) != sizes[k]:
+                raise ValueError(f"ensembler {name!r} asks for {k}={v}, but the model's is {sizes[k]}: drop "
+                                 f"{k} from its options (the model's sizes are used)")
+        return build(name, cfg, q01=q01, q99=q99, **sizes)
+
+    return make
 
 
 def _value(text: str):

@@ -215,12 +215,11 @@ def run_unit(policy, unit: Unit, backend: str = "cpu", max_steps: int | None = N
 def _calibration_batch(policy, unit: Unit, task, sim_suite: str, index: int, backend: str) -> list[dict]:
     """AdaHorizon at its defaults on one batch; each record keeps the MAD of every chunk the
     episode queried ("queries K"), what the Calibrator reads."""
-    from evla_jax.actions.registry import ensembler_from_config
     from evla_jax.evaluation import control
 
     (cell,) = unit.cells
     policy.bind([task.instruction])
-    ens = ensembler_from_config({"name": cell.ensembler, **dict(cell.options)})
+    ens = sweep.ensembler_factory(policy)({"name": cell.ensembler, **dict(cell.options)})[0]
     groups = [control.Group(ens, unit.per_cell)]
     keys = rollout.episode_keys(unit.seed, sim_suite, index, np.arange(unit.per_cell))
     render = bool(policy.needs_images)

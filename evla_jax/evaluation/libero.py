@@ -370,7 +370,6 @@ def run_libero(policy, suites: Sequence[str] = ("libero_spatial",), trials: int 
                progress: bool = True, jpeg: bool = True) -> dict:
     """Evaluate `policy` (a Policy, or a checkpoint folder for load_policy) on LIBERO suites with
     each ensembler; reports as the sim sweep's (report.py) when `out_dir` is given."""
-    from evla_jax.actions.registry import ensembler_from_config
     from evla_jax.evaluation import policy as P
     from evla_jax.evaluation import report, sweep
 
@@ -387,6 +386,7 @@ def run_libero(policy, suites: Sequence[str] = ("libero_spatial",), trials: int 
         offsets[s] = len(all_instr)
         all_instr += suite_tasks(s)[1]
     policy.bind(all_instr)
+    make = sweep.ensembler_factory(policy)  # the policy's chunk length, action dim and statistics
     t0 = time.time()
     records, horizons, vids = [], {}, []
     for s in suites:
@@ -394,7 +394,7 @@ def run_libero(policy, suites: Sequence[str] = ("libero_spatial",), trials: int 
         pool = _Pool(max(1, min(workers, n_jobs)), s, policy.needs_wrist, seed, RESOLUTION, jpeg)
         try:
             for c in cells:
-                ens = ensembler_from_config({"name": c.ensembler, **dict(c.options)})
+                ens = make({"name": c.ensembler, **dict(c.options)})[0]
                 r, h, v = run_suite(policy, s, c.label, ens, pool, trials=trials, seed=seed, tasks=tasks,
                                     max_steps=max_steps, videos=videos, progress=progress, task_offset=offsets[s])
                 records += r

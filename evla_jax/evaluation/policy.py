@@ -13,9 +13,10 @@ Protocol (what evaluate()/sweep() need; `Policy` below):
       None = any), action_mode ("delta" | "absolute"), name; cache_key: hashable, equal for two
       policies whose `apply` is the same function of (params, obs, ctx) (compiled programs are reused).
 
-VLAPolicy runs the shared inference transform in JAX (evla_jax.data.augment's loader resize and
-0.9-area centre crop, BOUNDS_Q99 proprio normalization, prompts tokenized once per bind) and
-unnormalizes both heads with the checkpoint's dataset statistics.
+VLAPolicy runs the shared inference transform in JAX (transforms.inference_observation: the
+loader's resize and the eval centre crop, BOUNDS_Q99 proprio normalization; prompts tokenized once
+per bind) and unnormalizes both heads with the checkpoint's dataset statistics; load_policy builds
+it through evla_jax.trained_policy, the one constructor of a trained policy.
 ExpertPolicy REPLAYS the scripted expert: for each batch it first runs the expert on the same
 episode keys and backend (no rendering) and records its actions; a query at step t returns the
 expert's actions t .. t+K-1 as both chunks (confidence 0). Physics is deterministic, so any
@@ -37,7 +38,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from evla_jax.actions.ensemblers import ChunkPrediction
-from evla_jax.actions.normalize import normalize
 
 K_DEFAULT, D_DEFAULT = 8, 7
 
@@ -286,28 +286,18 @@ class VLAPolicy(_HostCall):
         self._tokens = (jnp.asarray(tokens), jnp.asarray(mask), jnp.asarray(start))
 
     def batch_params(self, task, keys, backend):
-        a, p = self.statistics.action, self.statistics.proprio
-        f = lambda x: jnp.asarray(x, jnp.float32)
-        st = {"a_q01": f(a.q01), "a_q99": f(a.q99), "a_mask": jnp.asarray(a.mask), "p_q01": f(p.q01),
-              "p_q99": f(p.q99), "p_mask": jnp.asarray(p.mask)}
-        return {"weights": self.weights, "tokens": self._tokens, "stats": st}
+        from evla_jax.transforms import statistics_arrays
+
+        return {"weights": self.weights, "tokens": self._tokens, "stats": statistics_arrays(self.statistics)}
 
     def observation(self, params, obs, ctx):
-        """The model's Observation from raw frames (the shared inference transform, in JAX)."""
-        from evla_jax.data import augment as aug
-        from evla_jax.types import Observation
+        """The model's Observation from raw frames (transforms.inference_observation, in JAX)."""
+        from evla_jax.transforms import inference_observation
 
-        c, st = self.model_config, params["stats"]
-        prep = lambda im: aug.center_crop(aug.resize_like_loader(im, c.image_size), self.crop_scale)
-        if obs.get("image") is None:
-            raise ValueError("the VLA needs camera images: render the env (needs_images=True)")
-        tok, mask, start = (x[ctx["task_id"]] for x in params["tokens"])
-        proprio = None
-        if c.use_proprio:
-            proprio = normalize(obs["proprio"], st["p_q01"], st["p_q99"], st["p_mask"])
-        wrist = prep(obs["wrist_image"]) if c.use_wrist else None
-        return Observation(image=prep(obs["image"]), tokens=tok, token_mask=mask, action_start=start,
-                           wrist_image=wrist, proprio=proprio)
+        c = self.model_config
+        tokens = tuple(x[ctx["task_id"]] for x in params["tokens"])
+        return inference_observation(obs, tokens, params["stats"], image_size=c.image_size,
+                                     crop_scale=self.crop_scale, use_proprio=c.use_proprio, use_wrist=c.use_wrist)
 
     def apply(self, params, obs, ctx):
         from flax import nnx
@@ -320,11 +310,11 @@ class VLAPolicy(_HostCall):
 
 def load_policy(checkpoint_dir: str, step: int | None = None, dataset: str | None = None,
                 render_size: int | None = None, serving_layout: str = "auto",
-                serving_table: str | None = None) -> VLAPolicy:
-    """The VLA saved by train.py in `checkpoint_dir` (a run's workdir or its checkpoints/ folder):
-    model config and weights (checkpoints.restore_policy: weights only, no optimizer),
-    the dataset statistics (`dataset` picks one of several; default the config's first dataset),
-    the prompt tokenizer, the eval crop and the dataset's action mode.
+                serving_table: str | None = None, action_mode: str | None = None) -> VLAPolicy:
+    """The VLA saved by train.py in `checkpoint_dir` (a run's workdir or its checkpoints/ folder),
+    through the one trained-policy constructor (evla_jax.trained_policy.create_trained_policy:
+    weights only, the dataset statistics chosen by its rule, the prompt tokenizer, the transform's
+    eval crop, the dataset's action mode or `action_mode`).
 
     serving_layout "auto" (default) runs the layout export.py's default would serve (the rule of
     evla_jax/serving.py: the fastest measured layout within the accuracy bar, else "fused"), so what
@@ -332,38 +322,19 @@ def load_policy(checkpoint_dir: str, step: int | None = None, dataset: str | Non
     projections fused), "int8" / "int4" / "fp8" (quantized decoder), "as_trained" (the training
     layout). models/inference.py:to_serving_layout builds it."""
     from evla_jax import serving
-    from evla_jax.actions.tokenizer import check_fits, get_tokenizer
-    from evla_jax.data.augment import AugmentConfig
-    from evla_jax.data.datasets import get_spec
-    from evla_jax.data.statistics import load_statistics
-    from evla_jax.checkpoints import restore_policy
+    from evla_jax.trained_policy import create_trained_policy
 
     serving.check_layout(serving_layout)  # before the restore: a typo fails fast
-    mcfg, graphdef, params, meta = restore_policy(checkpoint_dir, step)
-    serving_layout, _ = serving.resolve(serving_layout, mcfg.name, serving_table)  # checks the name
-    config = meta["config"]
-    tokenizer = get_tokenizer((config.get("model") or {}).get("tokenizer"))
-    check_fits(tokenizer, mcfg.first_bin_id, f"the checkpoint {meta['directory']}")
-    table = load_statistics(meta["dataset_statistics"]) if meta["dataset_statistics"] else {}
-    if not table:
-        raise ValueError(f"checkpoint {meta['directory']} holds no dataset statistics: it cannot "
-                         f"unnormalize actions; save with dataset_statistics= (train.py does)")
-    if dataset is None:
-        first = [d[0] for d in (config.get("data") or {}).get("datasets", []) if d]
-        dataset = first[0] if first and first[0] in table else min(table)
-    if dataset not in table:
-        raise KeyError(f"no statistics for dataset {dataset!r} in {meta['directory']}; it has {sorted(table)}")
-    if serving_layout != "as_trained":
-        from evla_jax.models.inference import to_serving_layout
+    tp = create_trained_policy(checkpoint_dir, step, dataset=dataset, action_mode=action_mode)
+    tp.tokenizer, tp.statistics  # noqa: B018  (both checked before the serving layout is built)
+    return from_trained(tp, render_size=render_size, serving_layout=serving_layout, serving_table=serving_table,
+                        name=os.path.basename(os.path.normpath(checkpoint_dir)))
 
-        mcfg, graphdef, params = to_serving_layout(mcfg, params, serving_layout)
-    try:
-        mode = get_spec(dataset).action_mode
-    except (KeyError, ValueError):
-        mode = "delta"
-    augment = bool((config.get("data") or {}).get("augment", True))
-    return VLAPolicy(model_config=mcfg, graphdef=graphdef, weights=(params,),
-                     statistics=table[dataset], tokenizer=tokenizer,
-                     crop_scale=AugmentConfig().crop_scale if augment else 1.0, action_mode=mode,
-                     render_size=render_size, name=os.path.basename(os.path.normpath(checkpoint_dir)),
-                     run_config=config)
+
+def from_trained(tp, render_size: int | None = None, serving_layout: str = "auto", serving_table: str | None = None,
+                 name: str = "vla") -> VLAPolicy:
+    """A VLAPolicy of a trained_policy.TrainedPolicy in `serving_layout`."""
+    mcfg, graphdef, params, _, _ = tp.serving(serving_layout, serving_table)
+    return VLAPolicy(model_config=mcfg, graphdef=graphdef, weights=(params,), statistics=tp.statistics,
+                     tokenizer=tp.tokenizer, crop_scale=tp.crop_scale, action_mode=tp.action_mode,
+                     render_size=render_size, name=name, run_config=tp.config)

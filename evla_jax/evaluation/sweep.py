@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from evla_jax.actions import registry
-from evla_jax.actions.registry import NAMES, ensembler_from_config, get_ensembler
+from evla_jax.actions.registry import NAMES, get_ensembler
 from evla_jax.evaluation import control, rollout
 from evla_jax.sim import tasks as sim_tasks
 
@@ -81,10 +81,17 @@ class SweepResult:
     meta: dict
 
 
-def _groups(cells: Sequence[Cell], per_cell: int, ens_cache: dict, stats=None):
-    """One Group per run of consecutive cells that share an ensembler configuration. `stats`
-    (q01, q99) of the policy's actions fill in the options of ensemblers that judge the heads in
-    normalized units (actions.registry.resolve_options)."""
+def ensembler_factory(policy):
+    """registry.factory bound to `policy`'s chunk length and action dim (and, for a VLA, its
+    dataset's action q01 / q99, which the normalized variants need)."""
+    st = getattr(policy, "statistics", None)  # a VLA's dataset statistics (test policies have none)
+    q = (np.asarray(st.action.q01), np.asarray(st.action.q99)) if st is not None else (None, None)
+    return registry.factory(policy.chunk_len, policy.action_dim, *q)
+
+
+def _groups(cells: Sequence[Cell], per_cell: int, ens_cache: dict, make):
+    """One Group per run of consecutive cells that share an ensembler configuration, each built by
+    `make` (ensembler_factory(policy): the policy's sizes and statistics)."""
     groups, rows = [], []
     i = 0
     while i < len(cells):
@@ -93,10 +100,7 @@ def _groups(cells: Sequence[Cell], per_cell: int, ens_cache: dict, stats=None):
             j += 1
         key = (cells[i].ensembler, cells[i].options)
         if key not in ens_cache:
-            opts = dict(key[1])
-            if registry.entry(key[0]).needs_stats:
-                opts = registry.resolve_options(key[0], opts, *(stats or (None, None)))
-            ens_cache[key] = ensembler_from_config({"name": key[0], **opts})
+            ens_cache[key] = make({"name": key[0], **dict(key[1])})[0]
         thr = None
         if cells[i].threshold is not None:
             thr = tuple(float(c.threshold) for c in cells[i:j] for _ in range(per_cell))
@@ -140,15 +144,14 @@ def run_sweep(policy, suites: Sequence[str], cells: Sequence[Cell], episodes_per
     ens_cache: dict = {}
     instructions = [t.instruction for _, _, ts in suite_tasks for t in ts]
     policy.bind(instructions)
-    st = getattr(policy, "statistics", None)  # a VLA's dataset statistics (test policies have none)
-    stats = (np.asarray(st.action.q01), np.asarray(st.action.q99)) if st is not None else None
+    make = ensembler_factory(policy)
     task_id = 0
     for suite_name, sim_suite, ts in suite_tasks:
         names = [t.name for t in sim_tasks.suite(sim_suite)]
         for ti, task in enumerate(ts):
             index = names.index(task.name)
             for si, seed in enumerate(seeds):
-                groups, rows = _groups(cells, per_cell, ens_cache, stats)
+                groups, rows = _groups(cells, per_cell, ens_cache, make)
                 ok = {c.label: 0 for c in cells}
                 for r in range(rounds):
                     ep = np.concatenate([np.arange(r * per_cell, (r + 1) * per_cell)] * len(cells))  # cell-major, as rows

@@ -59,7 +59,7 @@ def ensure_sim_dataset(config, log=print) -> None:
     if val_writer is not None:
         val_writer.close()
     writer.close()  # the training dataset last: its folder is what marks the collection complete
-    from evla_jax.checkpoints import write_json_atomic
+    from evla_jax.atomic import write_json_atomic
 
     write_json_atomic(os.path.join(path, COLLECT_RECORD), wanted)
     log(f"collected in {report['seconds']:.0f} s: " + ", ".join(
@@ -74,7 +74,7 @@ def collect_to_memory(config, log=print, budget_s: float | None = None, num_envs
     the tasks until the budget is spent (sim.collect.collect); num_envs defaults to
     config.collect.num_envs, else 16. Returns (dataset, collect report)."""
     from evla_jax.data.memory import MemoryDataset
-    from evla_jax.sim import collect, tasks as sim_tasks
+    from evla_jax.sim import collect
 
     c = config.get("collect")
     if not c or not c.get("enabled", False):

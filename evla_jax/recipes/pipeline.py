@@ -85,19 +85,14 @@ def make_validation_hook(config, transform, make_val_iterator, log=print):
 def make_closed_loop_hook(config, transform, tokenizer):
     """(every, "closed_loop", fn): success in the twin on fixed VALIDATION seeds (never the final
     evaluation's), the current weights run through the evaluator as a restored policy would be."""
-    from evla_jax.data.augment import AugmentConfig
-    from evla_jax.data.datasets import get_spec
     from evla_jax.evaluation import evaluate
     from evla_jax.evaluation.policy import VLAPolicy
     from evla_jax.training import trainer
+    from evla_jax.trained_policy import action_mode_of
 
     mcfg = trainer.model_config_from(config)
-    name = _dataset_names(config)[0][0]
-    try:
-        mode = get_spec(name).action_mode
-    except (KeyError, ValueError):
-        mode = "delta"
-    crop = AugmentConfig().crop_scale if config.data.augment else 1.0
+    mode = action_mode_of(_dataset_names(config)[0][0])  # the trained-policy constructor's rules
+    crop = transform.eval_crop_scale
     tasks = [t.name for t in _collect_tasks(config)] if config.get("collect") else None
     ev = config.eval
 

@@ -35,7 +35,7 @@ from flax import nnx
 
 from evla_jax import atomic
 from evla_jax.weights.hf_config import load_model_config, model_config_to_dict
-from evla_jax.weights.safetensors_io import write_json_atomic
+from evla_jax.atomic import write_json_atomic
 
 PARAMS = "params"
 INDEX = "index.json"
@@ -172,12 +172,7 @@ def save_imported(out_dir: str, params: dict, model_config, *, dataset_statistic
     """Write `params` {path tuple: np.ndarray | jax.Array | Lazy} and the side files; returns out_dir."""
     out_dir = os.path.abspath(out_dir)
     check_out(out_dir, overwrite)
-    parent = os.path.dirname(out_dir)
-    os.makedirs(parent, exist_ok=True)
-    atomic.remove_stale(out_dir)
-    tmp = atomic.tmp_sibling(out_dir)
-    os.makedirs(tmp)
-    try:
+    with atomic.new_folder(out_dir, is_imported, what="imported checkpoint") as tmp:
         write_params(os.path.join(tmp, PARAMS), params, group_bytes)
         write_json_atomic(os.path.join(tmp, MODEL_CONFIG), model_config_to_dict(model_config))
         if dataset_statistics:
@@ -190,9 +185,6 @@ def save_imported(out_dir: str, params: dict, model_config, *, dataset_statistic
         if unused_writer is not None:
             unused_writer(os.path.join(tmp, UNUSED))
         write_json_atomic(os.path.join(tmp, MANIFEST), manifest or {})
-        atomic.swap_in(tmp, out_dir, is_imported, what="imported checkpoint")
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out_dir
 
 

@@ -33,7 +33,8 @@ from evla_jax import atomic
 from evla_jax.actions.tokenizer import model_file
 from evla_jax.weights import mapping
 from evla_jax.weights.hf_config import hf_config_from_model_config, timm_kwargs
-from evla_jax.weights.safetensors_io import Item, SafetensorsReader, write_file, write_json_atomic, write_sharded
+from evla_jax.atomic import write_json_atomic
+from evla_jax.weights.safetensors_io import Item, SafetensorsReader, write_file, write_sharded
 
 _NP = {"bfloat16": np.dtype(ml_dtypes.bfloat16), "float32": np.dtype(np.float32), "float16": np.dtype(np.float16)}
 COMPONENT_PREFIXES = {"action_head.": "action_head", "proprio_projector.": "proprio_projector"}
@@ -150,11 +151,7 @@ def export_hf(out_dir: str, state, cfg, *, dataset_statistics: Optional[dict] = 
 
     out_dir = os.path.abspath(out_dir)
     atomic.check_replace(out_dir, overwrite, atomic.has_marker, what="Hugging Face export")
-    os.makedirs(os.path.dirname(out_dir), exist_ok=True)
-    atomic.remove_stale(out_dir)
-    tmp = atomic.tmp_sibling(out_dir)
-    os.makedirs(tmp)
-    try:
+    with atomic.new_folder(out_dir, atomic.has_marker, what="Hugging Face export") as tmp:
         if hf_extra_dir and os.path.isdir(hf_extra_dir):
             for f in os.listdir(hf_extra_dir):
                 if f != "config.json":
@@ -172,9 +169,6 @@ def export_hf(out_dir: str, state, cfg, *, dataset_statistics: Optional[dict] = 
         if tokenizer:
             shutil.copyfile(tokenizer, os.path.join(tmp, "tokenizer.model"))
         atomic.write_marker(tmp, "evla_jax.weights.export_hf")  # what --overwrite may replace
-        atomic.swap_in(tmp, out_dir, atomic.has_marker, what="Hugging Face export")
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     summary = dict(out=out_dir, files=files, tensors=len(main) + sum(map(len, comps.values())),
                    lora_merged=merged, unused_carried=bool(unused_tensors and os.path.isfile(unused_tensors)),
                    dtype=dtype)
@@ -202,10 +196,10 @@ def export_checkpoint(ckpt_dir: str, out_dir: str, **kw) -> dict:
 
 def export_run(run_dir: str, out_dir: str, step: Optional[int] = None, **kw) -> dict:
     """Export a train.py run (its workdir or checkpoints/ folder; default the latest step)."""
-    from evla_jax.checkpoints import restore_policy
+    from evla_jax.trained_policy import create_trained_policy
 
-    cfg, _, params, meta = restore_policy(run_dir, step)  # weights only: no optimizer state read
-    tok = (meta["config"].get("model") or {}).get("tokenizer")
+    tp = create_trained_policy(run_dir, step)  # weights only: no optimizer state read
+    tok = tp.tokenizer_name
     if tok == "builtin:bytes":
         tok = None  # what a folder without tokenizer.model is read as
     elif isinstance(tok, str) and tok.startswith("builtin:"):
@@ -218,8 +212,8 @@ def export_run(run_dir: str, out_dir: str, step: Optional[int] = None, **kw) -> 
         if not os.path.isfile(tok):
             raise ExportError(f"{run_dir} was trained with the tokenizer {tok!r}, which is not here: pass "
                               f"a run whose tokenizer.model exists on this machine")
-    return export_hf(out_dir, params, cfg, dataset_statistics=meta["dataset_statistics"] or None,
-                     tokenizer=tok, step=meta["step"], **kw)
+    return export_hf(out_dir, tp.params, tp.model_config, dataset_statistics=tp.statistics_table or None,
+                     tokenizer=tok, step=tp.step, **kw)
 
 
 def main(argv=None) -> int:

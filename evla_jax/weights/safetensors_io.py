@@ -25,6 +25,8 @@ from typing import Callable, Iterable, Iterator, NamedTuple, Sequence
 import ml_dtypes
 import numpy as np
 
+from evla_jax.atomic import write_json_atomic
+
 _DTYPES = {
     "F64": np.dtype(np.float64), "F32": np.dtype(np.float32), "F16": np.dtype(np.float16),
     "BF16": np.dtype(ml_dtypes.bfloat16), "I64": np.dtype(np.int64), "I32": np.dtype(np.int32),
@@ -239,14 +241,6 @@ def write_sharded(out_dir: str, items: Iterable[Item], max_shard_bytes: int = 5 
     index = {"metadata": {"total_size": sum(_nbytes(it) for it in items)}, "weight_map": weight_map}
     write_json_atomic(os.path.join(out_dir, INDEX_NAME), index)
     return names
-
-
-def write_json_atomic(path: str, obj) -> None:
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(obj, f, indent=2, sort_keys=False)
-        f.write("\n")
-    os.replace(tmp, path)
 
 
 def iter_items(reader: SafetensorsReader) -> Iterator[Item]:

@@ -1,6 +1,6 @@
 """Both action heads of a trained policy, side by side on the same resets: which chunk stalls, and where.
 
-  python benchmarks/head_probe.py --checkpoint runs/sim_cpu --task open_drawer          # 8 envs, seed 100007
+  python experiments/failures/head_probe.py --checkpoint runs/sim_cpu --task open_drawer          # 8 envs, seed 100007
 
 For each head ("disc": the discrete chunk executed whole, as AR does; "cont": the continuous chunk
 executed whole), the same episodes (keys split from --seed; the default is the VALIDATION stream's
@@ -8,7 +8,7 @@ first seed, never the evaluation's) run in the MuJoCo C twin with the policy cal
 At every call it records, averaged over the envs and the chunk: |cont| and |disc| of dx, dy, dz
 (mm a step), |disc - cont|, the gripper command of each head, the share of discrete actions
 whose translation is below 0.1 mm (the zero bin) and where the gripper is (mean eef xyz, m).
-Prints the table per head, the successes, and writes benchmarks/results/head_probe_cpu.json
+Prints the table per head, the successes, and writes experiments/failures/results/head_probe_cpu.json
 (machine, command, date). Measures only.
 """
 
@@ -16,10 +16,8 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository
 
 
 def probe(policy, task, n: int, seed: int, head: str) -> dict:
@@ -55,7 +53,7 @@ def main(argv=None):
     ap.add_argument("--task", default="open_drawer")
     ap.add_argument("--episodes", type=int, default=8)
     ap.add_argument("--seed", type=int, default=100007, help="reset keys (default: the validation stream's)")
-    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "head_probe_cpu.json"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "experiments", "failures", "results", "head_probe_cpu.json"))
     a = ap.parse_args(argv)
     from benchmarks import common
     from evla_jax.evaluation.policy import load_policy

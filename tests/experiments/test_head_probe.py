@@ -1,4 +1,4 @@
-"""benchmarks/head_probe.py against a policy whose two chunks are known constants: the recorded
+"""experiments/failures/head_probe.py against a policy whose two chunks are known constants: the recorded
 sizes equal the hand-computed ones, and the head asked for is the one the arm executes."""
 
 import os
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from benchmarks import head_probe  # noqa: E402
+from experiments.failures import head_probe  # noqa: E402
 from evla_jax.actions.ensemblers import ChunkPrediction  # noqa: E402
 from evla_jax.sim import tasks  # noqa: E402
 

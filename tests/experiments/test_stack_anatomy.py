@@ -1,4 +1,4 @@
-"""benchmarks/stack_anatomy.py end to end on a random-weight debug checkpoint (load_policy, MuJoCo C):
+"""experiments/failures/stack_anatomy.py end to end on a random-weight debug checkpoint (load_policy, MuJoCo C):
 the expert's rows against the same episodes re-run here straight from the env's qpos, the JSON
 record, and the refusal of evaluation-stream seeds."""
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from benchmarks import stack_anatomy  # noqa: E402
+from experiments.failures import stack_anatomy  # noqa: E402
 
 SEED = 100007
 

@@ -2,12 +2,12 @@
 them, solve the tasks open-loop? A stage around evla_jax.evaluation.labels that runs small here
 and full on a GPU.
 
-  python benchmarks/labels.py                          # CPU rehearsal: MJX, 1 task, 2 envs
-  python benchmarks/labels.py --full                   # GPU: MJX, every task of "real", 64 episodes
-  python benchmarks/labels.py --backend cpu --episodes 16 --tasks ""   # MuJoCo C, whole suite
+  python experiments/labels/labels.py                          # CPU rehearsal: MJX, 1 task, 2 envs
+  python experiments/labels/labels.py --full                   # GPU: MJX, every task of "real", 64 episodes
+  python experiments/labels/labels.py --backend cpu --episodes 16 --tasks ""   # MuJoCo C, whole suite
 
 Prints the per-task table (expert success, replay success per variant) and writes the report
-with the machine, command and date to benchmarks/results/labels_<backend>.json (atomically; a
+with the machine, command and date to experiments/labels/results/labels_<backend>.json (atomically; a
 --full run to labels_<backend>_full.json). Measures only; asserts nothing.
 """
 

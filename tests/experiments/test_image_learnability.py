@@ -1,4 +1,4 @@
-"""benchmarks/image_learnability.py: the frames line up with the expert's actions, the baseline is
+"""experiments/image/image_learnability.py: the frames line up with the expert's actions, the baseline is
 the best constant's L1 computed independently, and a few fitting steps run for every variant."""
 
 import os
@@ -10,7 +10,7 @@ import pytest
 from flax import nnx
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from benchmarks import image_learnability as il  # noqa: E402
+from experiments.image import image_learnability as il  # noqa: E402
 from evla_jax.actions.normalize import normalize  # noqa: E402
 from evla_jax.actions.tokenizer import ByteTokenizer  # noqa: E402
 from evla_jax.data.statistics import ArrayStats, DatasetStatistics  # noqa: E402

@@ -25,7 +25,7 @@ B_VARIANTS=${B_VARIANTS:-"small: train.steps=6000 optim.total_steps=6000 train.t
   --total_s $B_S --backend cpu --copy_curves --variants "$B_VARIANTS" > "$OUT/b.log" 2>&1 &
 wait
 # does the GPU-trained `small` policy read its image? (docs/learning.md 2.5: the CPU default does not)
-[ -d /tmp/lw_gpu/small/checkpoints ] && [ $SECONDS -lt 560 ] && timeout $((590 - SECONDS)) python benchmarks/image_probe.py --checkpoint /tmp/lw_gpu/small \
+[ -d /tmp/lw_gpu/small/checkpoints ] && [ $SECONDS -lt 560 ] && timeout $((590 - SECONDS)) python experiments/image/image_probe.py --checkpoint /tmp/lw_gpu/small \
   --tasks pick_block_away,stack_block_on_block2 --episodes 32 --features 0 --out "$OUT/gpu/image_probe.json" 2>&1 | grep "^step"
 [ -f "$OUT/a.log" ] && grep -v -i "warp" "$OUT/a.log" | grep -v "^\[.*\] val at" | tail -14
 [ -f "$OUT/b.log" ] && grep -v -i "warp" "$OUT/b.log" | grep -v "^\[.*\] val at" | tail -14

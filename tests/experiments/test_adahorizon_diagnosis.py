@@ -1,4 +1,4 @@
-"""benchmarks/adahorizon_diagnosis.py's per-cut bookkeeping on hand-made chunks: which dim
+"""experiments/adahorizon/adahorizon_diagnosis.py's per-cut bookkeeping on hand-made chunks: which dim
 dominates the MAD at the step where AdaHorizon stopped, in raw and in normalized units, whether
 the heads disagree on the gripper there, and whether the cut-off tail held a planned close; the
 per-task summary pairs each examined episode with the compared ensembler's."""
@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks import adahorizon_diagnosis as diag
+from experiments.adahorizon import adahorizon_diagnosis as diag
 
 K, D = 8, 7
 HALF = np.array([0.0165, 0.0255, 0.0245, 0.02, 0.05, 0.2])

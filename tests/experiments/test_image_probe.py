@@ -1,4 +1,4 @@
-"""benchmarks/image_probe.py against policies whose answers are known: one that returns the expert's
+"""experiments/image/image_probe.py against policies whose answers are known: one that returns the expert's
 own first chunk for each layout (looked up by its image) must score correlation and R^2 of 1, one
 that ignores its inputs a spread of 0 and no correlation; the ridge probe against synthetic data."""
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from benchmarks import image_probe  # noqa: E402
+from experiments.image import image_probe  # noqa: E402
 from evla_jax.actions.ensemblers import ChunkPrediction  # noqa: E402
 from evla_jax.sim import tasks  # noqa: E402
 

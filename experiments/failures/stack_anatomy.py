@@ -4,16 +4,16 @@ it came while lifted, where it was let go, the end-state terms of the success co
 (sim/tasks.py success: xy < 25 mm, resting on block2's top within 12 mm, block2 on the board,
 not held), how far block2 was pushed; beside the scripted expert on the same layouts.
 
-  python benchmarks/stack_anatomy.py --checkpoint runs/wpn_h8_5k
-  python benchmarks/stack_anatomy.py --checkpoint runs/wpn_h8_5k --no_expert --assist_lift 0.08 \\
-      --out benchmarks/results/stack_anatomy_assist.json
+  python experiments/failures/stack_anatomy.py --checkpoint runs/wpn_h8_5k
+  python experiments/failures/stack_anatomy.py --checkpoint runs/wpn_h8_5k --no_expert --assist_lift 0.08 \\
+      --out experiments/failures/results/stack_anatomy_assist.json
 
 Runs the policy (load_policy, the evaluator's jitted control step, --ensembler) and the expert on
 MuJoCo C with the episode keys eval.py's sweep gives (seed, suite "real", task, episode 0..N-1),
 on VALIDATION seeds only (config.seed + 100000): seeds of the evaluation stream (200000..299999)
 are refused. The counterfactuals --binarize_grip and --assist_lift change the policy's executed
 actions, so their numbers describe a modified policy, not the trained one. Prints one line per
-episode and a min-max summary per kind, writes benchmarks/results/stack_anatomy_cpu.json (and,
+episode and a min-max summary per kind, writes experiments/failures/results/stack_anatomy_cpu.json (and,
 with --traces, every step). Measures only; asserts nothing.
 """
 
@@ -21,12 +21,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository
 
 TASK = "stack_block_on_block2"
 SUITE = "real"
@@ -183,7 +181,7 @@ def main(argv=None) -> dict:
                          "27 mm a step, once per episode")
     ap.add_argument("--no_expert", action="store_true", help="skip the scripted expert's episodes")
     ap.add_argument("--traces", help="also write every step (block, block2, held, action) of every episode here")
-    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "stack_anatomy_cpu.json"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "experiments", "failures", "results", "stack_anatomy_cpu.json"))
     a = ap.parse_args(argv)
     seeds = validation_seeds(a.seeds)
 

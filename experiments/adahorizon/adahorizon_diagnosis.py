@@ -2,8 +2,8 @@
 dominates the MAD, whether the cut-off tail held a planned gripper change, and what that costs per
 task, against AR (the same discrete chunk executed whole) on the same episodes.
 
-  nice -n 10 python benchmarks/adahorizon_diagnosis.py --checkpoint runs/sim_cpu --episodes_per_task 8
-  python benchmarks/adahorizon_diagnosis.py --checkpoint RUN --ensembler adahorizon_norm:threshold=0.3
+  nice -n 10 python experiments/adahorizon/adahorizon_diagnosis.py --checkpoint runs/sim_cpu --episodes_per_task 8
+  python experiments/adahorizon/adahorizon_diagnosis.py --checkpoint RUN --ensembler adahorizon_norm:threshold=0.3
 
 Episodes: the run's trained tasks, VALIDATION seeds (recipes.pipeline.val_seed; never the
 evaluation stream the tables use), episodes 0..n-1 of rollout.episode_keys, MuJoCo C envs, the
@@ -18,7 +18,7 @@ rule sums), the dominant dim, the same in normalized units (|.|_d / ((q99 - q01)
 the heads disagree on the gripper there (one > 0.5, the other < 0.5), and whether the discrete
 chunk's cut-off tail (steps s..K-1) held a gripper change (its open/closed state differs from the
 last executed action's). Writes the per-cut records (JSON lines, gzip) beside the summary
-appended to benchmarks/results/adahorizon_diagnosis_<platform>.json (card, command, date).
+appended to experiments/adahorizon/results/adahorizon_diagnosis_<platform>.json (card, command, date).
 Measures only; asserts nothing.
 """
 
@@ -35,8 +35,7 @@ import tempfile
 import time
 from collections import Counter, defaultdict
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository
 DIMS = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 
 
@@ -53,7 +52,7 @@ def parse_args(argv=None):
     p.add_argument("--time_budget_s", type=float, default=600.0, help="no new task starts after this")
     p.add_argument("--log", default=None,
                    help="per-cut JSON lines .gz (default: RUN_DIR/diagnosis/cuts_<seed>.jsonl.gz)")
-    p.add_argument("--no-write", action="store_true", help="append no record to benchmarks/results/")
+    p.add_argument("--no-write", action="store_true", help="append no record to experiments/adahorizon/results/")
     return p.parse_args(argv)
 
 
@@ -272,13 +271,13 @@ def main(argv=None):
                      for r in rows)
     os.replace(log + ".tmp", log)
     rec = {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-           "command": "python benchmarks/adahorizon_diagnosis.py " + " ".join(sys.argv[1:] if argv is None else argv),
+           "command": "python experiments/adahorizon/adahorizon_diagnosis.py " + " ".join(sys.argv[1:] if argv is None else argv),
            "card": jax.devices()[0].device_kind, "host": py_platform.node(), "cpus": os.cpu_count(),
            "checkpoint": a.checkpoint, "seed": seed, "episodes_per_task": n, "ensembler": specs[0],
            "compare": specs[1] if a.compare else None, "seconds": round(time.monotonic() - t0, 1), "log": log,
            "summary": summary, "table": text}
     if not a.no_write:
-        path = os.path.join(ROOT, "benchmarks", "results", f"adahorizon_diagnosis_{a.platform}.json")
+        path = os.path.join(ROOT, "experiments", "adahorizon", "results", f"adahorizon_diagnosis_{a.platform}.json")
         hist = json.load(open(path)) if os.path.exists(path) else []
         _atomic_json(path, hist + [rec])
     print(f"per-cut log: {log}; {rec['seconds']} s")

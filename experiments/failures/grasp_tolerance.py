@@ -1,8 +1,8 @@
 """How precise must a policy be to grasp? The scripted expert with its grasp target perturbed
 (issue 16: what limits the CPU default's policy on the block, the rock and the stack).
 
-  python benchmarks/grasp_tolerance.py                       # the perturbations below, 32 episodes each
-  python benchmarks/grasp_tolerance.py --episodes 16 --tasks pick_block_away
+  python experiments/failures/grasp_tolerance.py                       # the perturbations below, 32 episodes each
+  python experiments/failures/grasp_tolerance.py --episodes 16 --tasks pick_block_away
 
 Each row runs the expert on MuJoCo C (no rendering) on collection's own keys (seed 123, not a
 training, validation or evaluation stream), with one change to where it grasps:
@@ -11,7 +11,7 @@ training, validation or evaluation stream), with one change to where it grasps:
   x_+10mm ...   the grasp point moved by 5 / 10 / 15 mm along x or y, or 5 mm up / down
 The perturbation replaces `sim.expert._grasp_target` for this process only (the expert's act reads
 it); the episode, the tasks' success test and the physics are the env's own.
-Prints successes per task and perturbation, writes benchmarks/results/grasp_tolerance_cpu.json
+Prints successes per task and perturbation, writes experiments/failures/results/grasp_tolerance_cpu.json
 (machine, command, date). Measures only; asserts nothing.
 """
 
@@ -19,11 +19,9 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository
 
 TASKS = "pick_block_away,pick_rock_right,pick_ball_left,stack_block_on_block2"
 PERTURB = {  # name -> (yaw scale, yaw offset rad, [dx, dy, dz] m)
@@ -48,7 +46,7 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=32, help="episodes per task and perturbation (batches of 16)")
     ap.add_argument("--perturb", nargs="+", default=list(PERTURB), choices=list(PERTURB))
     ap.add_argument("--seed", type=int, default=123)
-    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "grasp_tolerance_cpu.json"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "experiments", "failures", "results", "grasp_tolerance_cpu.json"))
     a = ap.parse_args(argv)
 
     import jax.numpy as jnp

@@ -1,7 +1,7 @@
 """Does a trained policy read the camera image? Three measurements on validation-seed layouts.
 
-  python benchmarks/image_probe.py --checkpoint runs/sim_cpu                 # its latest step
-  python benchmarks/image_probe.py --checkpoint runs/sim_cpu --steps 2000,3400 --tasks pick_block_away
+  python experiments/image/image_probe.py --checkpoint runs/sim_cpu                 # its latest step
+  python experiments/image/image_probe.py --checkpoint runs/sim_cpu --steps 2000,3400 --tasks pick_block_away
 
 1. At the reset, the arm's pose (the proprio) is the same in every layout; only the image differs.
    For each of --episodes layouts (keys split from --seed, the VALIDATION stream's first seed by
@@ -17,7 +17,7 @@
    of the layouts fit, 1/3 scored (R^2, rmse mm). High R^2 there with a blind policy says the
    information reaches the decoder and is not used.
 
-Prints a table per checkpoint step and writes benchmarks/results/image_probe_cpu.json (machine,
+Prints a table per checkpoint step and writes experiments/image/results/image_probe_cpu.json (machine,
 command, date). Measures only.
 """
 
@@ -25,12 +25,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository
 
 PICK_TASKS = "pick_block_away,pick_ball_left,pick_rock_right,stack_block_on_block2"
 
@@ -143,7 +141,7 @@ def main(argv=None):
     ap.add_argument("--features", type=int, default=192, help="layouts for the ridge probe (0: skip it)")
     ap.add_argument("--pre", type=int, default=5, help="expert steps before the swap probe")
     ap.add_argument("--seed", type=int, default=100007, help="reset keys (default: the validation stream's)")
-    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "image_probe_cpu.json"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "experiments", "image", "results", "image_probe_cpu.json"))
     a = ap.parse_args(argv)
     from benchmarks import common
     from evla_jax.evaluation.policy import load_policy

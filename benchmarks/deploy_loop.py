@@ -1,8 +1,8 @@
 """The deploy control loop's rate with an exported policy of a given size (random weights).
 
-    python deploy/bench_loop.py --size=small                 # this CPU: export, then both loops
-    python deploy/bench_loop.py --size=7b --arms=dry         # on the GPU machine
-    python deploy/bench_loop.py --size=7b --serving-layout=int8   # the 24 GB card's layout
+    python benchmarks/deploy_loop.py --size=small                 # this CPU: export, then both loops
+    python benchmarks/deploy_loop.py --size=7b --arms=dry         # on the GPU machine
+    python benchmarks/deploy_loop.py --size=7b --serving-layout=int8   # the 24 GB card's layout
 
 It exports a model of `--size` with random weights (the same artifact a checkpoint gives: cpu and
 cuda, symbolic batch, AdaHorizon inside), loads it as run_arm.py does, and runs the loop
@@ -10,7 +10,9 @@ cuda, symbolic batch, AdaHorizon inside), loads it as run_arm.py does, and runs 
   sim  the simulated arm with its rendered camera (adds MuJoCo physics and the ray-cast render)
   dry  the serial arm's path without a port (--dry-run): calibration and pulses, a fixed frame
 Prints a table of per-stage times and the achieved rate; appends the rows with card, command and
-date to benchmarks/results/deploy_loop_<platform>.json. Random weights make the actions
+date to benchmarks/results/deploy_loop_<platform>.json. (A benchmark of deploy/, kept here with
+the others; it imports deploy/ and evla_jax, with the repository root importable: `pip install -e .`
+or PYTHONPATH=. as every benchmark.) Random weights make the actions
 meaningless (the arm wanders, IK rejects some targets): only the timing is the point.
 """
 
@@ -26,9 +28,6 @@ import tempfile
 import time
 
 import numpy as np
-
-if __package__ in (None, ""):
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -122,7 +121,7 @@ def main(argv=None) -> int:
     entry = {"benchmark": "deploy_loop", "size": a.size, "card": card, "host": platform.node(),
              "cpus": os.cpu_count(), "jax": jax.__version__,
              "date": datetime.datetime.now().isoformat(timespec="seconds"),
-             "command": "deploy/bench_loop.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+             "command": "benchmarks/deploy_loop.py " + " ".join(argv if argv is not None else sys.argv[1:]),
              "serving_layout": policy.exported.manifest["model"].get("serving_layout"),
              "export_s": export_s, "load_first_call_s": load_s, "rows": rows}
     runs = []

@@ -1,7 +1,7 @@
 """Can the VLA learn to read the object's position from the image? A fit where only the image helps.
 
-  python benchmarks/image_learnability.py --checkpoint runs/sim_cpu --lrs 2e-3,5e-4,2.5e-4
-  python benchmarks/image_learnability.py --checkpoint runs/sim_cpu --lrs 5e-4 --frames_per_layout 8
+  python experiments/image/image_learnability.py --checkpoint runs/sim_cpu --lrs 2e-3,5e-4,2.5e-4
+  python experiments/image/image_learnability.py --checkpoint runs/sim_cpu --lrs 5e-4 --frames_per_layout 8
 
 A freshly initialized model of the checkpoint's config (its dataset statistics normalize the
 actions) is fitted with AdamW (global clip 1.0, weight decay 0.01, constant lr, no warmup) and the
@@ -14,7 +14,7 @@ the correlation of the chunk's summed x and y with the expert's. Variants: `prop
 (the model without the proprio token), `proprio_dropout` (zeroed in half of each batch),
 `projector_norm` (the projected patches RMS-normalized); --vis_lr sets a separate lr for the
 towers and the projector, --b2 Adam's beta2, --start_jitter the training layouts' start poses
-(cpu_env). Writes benchmarks/results/image_learnability_cpu.json after each run. Measures only.
+(cpu_env). Writes experiments/image/results/image_learnability_cpu.json after each run. Measures only.
 """
 
 from __future__ import annotations
@@ -22,13 +22,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
-import sys
 import time
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository
 
 VARIANTS = ("proprio", "no_proprio", "proprio_dropout", "projector_norm")
 
@@ -36,7 +34,7 @@ VARIANTS = ("proprio", "no_proprio", "proprio_dropout", "projector_norm")
 def expert_frames(task, n: int, seed: int, frames_per_layout: int, size: int, start_jitter: float = 0.0):
     """(images "N*T S S 3", proprio "N*T 8", chunks "N*T 8 7") of the expert's first T steps of n
     layouts, layout-major (frame t of layout i at i*T + t); chunks are the next 8 expert actions."""
-    from benchmarks.image_probe import _env
+    from experiments.image.image_probe import _env
 
     t_len = frames_per_layout
     env, obs = _env(task, n, seed, size, start_jitter)
@@ -175,7 +173,7 @@ def main(argv=None):
     ap.add_argument("--test_layouts", type=int, default=64)
     ap.add_argument("--frames_per_layout", type=int, default=1)
     ap.add_argument("--start_jitter", type=float, default=0.0)
-    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "image_learnability_cpu.json"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "experiments", "image", "results", "image_learnability_cpu.json"))
     a = ap.parse_args(argv)
     from benchmarks import common
     from evla_jax.evaluation.policy import load_policy

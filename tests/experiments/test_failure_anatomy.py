@@ -1,4 +1,4 @@
-"""benchmarks/failure_anatomy.py's per-episode numbers on a hand-built trajectory: the closest
+"""experiments/failures/failure_anatomy.py's per-episode numbers on a hand-built trajectory: the closest
 approach in the plane, the first step the gripper command falls below half open, the distance
 then, and how far the object rose."""
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", ".."))
-from benchmarks import failure_anatomy  # noqa: E402
+from experiments.failures import failure_anatomy  # noqa: E402
 
 
 def test_episode_stats_of_a_hand_built_grasp():

@@ -2,15 +2,15 @@
 when it first closed and how far from the object it was then, and whether the object rose
 (issue 16: the anatomy of the CPU default's failures, beside the expert's own timing).
 
-  python benchmarks/failure_anatomy.py --checkpoint runs/sim_cpu
-  python benchmarks/failure_anatomy.py --checkpoint runs/sim_cpu --tasks pick_block_away --episodes 8
+  python experiments/failures/failure_anatomy.py --checkpoint runs/sim_cpu
+  python experiments/failures/failure_anatomy.py --checkpoint runs/sim_cpu --tasks pick_block_away --episodes 8
 
 Runs the CPU evaluator (sweep.run_sweep, MuJoCo C) on the VALIDATION seeds (config.seed +
 100000; --stream evaluation describes a final evaluation's episodes instead) and records, after
 every env step, the gripper tip and the task object's position (sim/tasks.py eef_pos, body_pos) and the gripper command: `CpuEnv.step` is
 wrapped for this process only. The scripted expert runs the same layouts' task from its own
 keys for the reference close times. Prints one line per episode and a summary per task, writes
-benchmarks/results/failure_anatomy_cpu.json. Measures only; asserts nothing.
+experiments/failures/results/failure_anatomy_cpu.json. Measures only; asserts nothing.
 """
 
 from __future__ import annotations
@@ -19,12 +19,10 @@ import argparse
 import collections
 import functools
 import os
-import sys
 
 import numpy as np
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the repository
 
 
 def _first(mask):
@@ -51,7 +49,7 @@ def main(argv=None):
     ap.add_argument("--stream", default="validation", choices=("validation", "evaluation"),
                     help="the run's validation seeds (default; for diagnosis while choosing a recipe) or its "
                          "evaluation seeds (to describe a final evaluation's episodes, never to tune on)")
-    ap.add_argument("--out", default=os.path.join(ROOT, "benchmarks", "results", "failure_anatomy_cpu.json"))
+    ap.add_argument("--out", default=os.path.join(ROOT, "experiments", "failures", "results", "failure_anatomy_cpu.json"))
     a = ap.parse_args(argv)
 
     import jax
