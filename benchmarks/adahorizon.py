@@ -16,12 +16,10 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import platform as py_platform
 import statistics
 import sys
-import tempfile
 import time
 
 
@@ -191,19 +189,9 @@ def main(argv=None):
         "rows": rows,
         "paper_overhead_ms": 0.9,
     }
-    history = []
-    if os.path.exists(out):
-        with open(out) as f:
-            history = json.load(f)
-        if not isinstance(history, list):
-            raise SystemExit(f"{out} is not a list of benchmark records; move it away and rerun")
-    history.append(record)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(out), prefix=".adahorizon_", suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(history, f, indent=1)
-    os.chmod(tmp, 0o644)  # mkstemp creates 0600
-    os.replace(tmp, out)
-    print(f"\nappended to {out}")
+    from benchmarks.common import append_record
+
+    append_record(out, record)
     return rows
 
 

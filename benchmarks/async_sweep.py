@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import math
 import os
 import platform as py_platform
@@ -216,16 +215,9 @@ def plot(rows, path, title):
 
 
 def _append_json(path, rec):
-    os.makedirs(os.path.dirname(path), exist_ok=True)
-    history = []
-    if os.path.exists(path):
-        with open(path) as f:
-            history = json.load(f)
-    history.append(rec)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".async_sweep_", suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(history, f, indent=1)
-    os.replace(tmp, path)
+    from benchmarks.common import append_record
+
+    append_record(path, rec)
 
 
 def main(argv=None):

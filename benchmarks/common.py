@@ -20,11 +20,13 @@ from flax import nnx
 
 # ---------------------------------------------------------------- results records
 def record_header(script: str, argv=None, machine: str = "CPU only") -> dict:
-    """date (UTC), the command that ran `script` (benchmarks/<script>) with `argv` (default
-    sys.argv[1:]) and the machine (processor, cores, `machine`)."""
+    """date (UTC), the command that ran `script` (benchmarks/<script>, or a path from the
+    repository root such as experiments/image/image_probe.py) with `argv` (default sys.argv[1:])
+    and the machine (processor, cores, `machine`)."""
     args = argv if argv is not None else sys.argv[1:]
+    path = script if "/" in script else f"benchmarks/{script}"
     return {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "command": f"python benchmarks/{script} " + " ".join(args),
+            "command": f"python {path} " + " ".join(args),
             "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores ({machine})"}
 
 
@@ -36,6 +38,26 @@ def write_record(path: str, rec: dict) -> None:
         json.dump(rec, f, indent=1)
     os.replace(tmp, path)
     print(f"wrote {path}")
+
+
+def append_record(path: str, rec: dict, indent: int = 1) -> None:
+    """Append `rec` to the JSON list of records at `path` (created if missing; one earlier record
+    that is not a list is kept as the first), written atomically (evla_jax.atomic.write_file)."""
+    from evla_jax import atomic
+
+    history = []
+    if os.path.exists(path):
+        with open(path) as f:
+            history = json.load(f)
+        history = history if isinstance(history, list) else [history]
+    history.append(rec)
+
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(history, f, indent=indent)
+
+    atomic.write_file(path, write)
+    print(f"appended to {path}")
 
 
 # ---------------------------------------------------------------- random weights in our model

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import platform as py_platform
 import sys
@@ -188,18 +187,9 @@ def main(argv=None):
         dataset=a.dataset if a.data_dir else f"fake {a.dataset} {a.episodes}x{a.steps} @256px",
         rows=rows,
     )
-    history = []
-    if os.path.exists(out):
-        with open(out) as f:
-            history = json.load(f)
-        if not isinstance(history, list):
-            raise SystemExit(f"{out} is not a list of benchmark records; move it away and rerun")
-    history.append(record)
-    fd, tmpf = tempfile.mkstemp(dir=os.path.dirname(out), prefix=".data_", suffix=".json")
-    with os.fdopen(fd, "w") as fh:
-        json.dump(history, fh, indent=1)
-    os.replace(tmpf, out)
-    print(f"\nappended to {out}")
+    from benchmarks.common import append_record
+
+    append_record(out, record)
     return rows
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import platform
 import sys
@@ -124,16 +123,9 @@ def main(argv=None) -> int:
              "command": "benchmarks/deploy_loop.py " + " ".join(argv if argv is not None else sys.argv[1:]),
              "serving_layout": policy.exported.manifest["model"].get("serving_layout"),
              "export_s": export_s, "load_first_call_s": load_s, "rows": rows}
-    runs = []
-    if os.path.isfile(path):
-        with open(path) as f:
-            runs = json.load(f)
-        runs = runs if isinstance(runs, list) else [runs]
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(runs + [entry], f, indent=2)
-    os.replace(tmp, path)
-    print(f"appended to {path}")
+    from benchmarks.common import append_record
+
+    append_record(path, entry, indent=2)
     return 0
 
 

@@ -19,11 +19,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
-import json
 import os
 import platform as py_platform
 import sys
-import tempfile
 import time
 
 
@@ -174,17 +172,9 @@ def main(argv=None):
     if a.no_write:
         return rec
     out = a.out or os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", f"eval_{a.platform}.json")
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    history = []
-    if os.path.exists(out):
-        with open(out) as f:
-            history = json.load(f)
-    history.append(rec)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(out), prefix=".eval_", suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(history, f, indent=1)
-    os.replace(tmp, out)
-    print(f"appended to {out}")
+    from benchmarks.common import append_record
+
+    append_record(out, rec)
     return rec
 
 

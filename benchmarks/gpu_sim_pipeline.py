@@ -240,7 +240,7 @@ class CompileLog:
 
 class BudgetStop:
     """From `seconds` on, SIGTERM this process every 2 s until the block ends: the trainer's own
-    StopSignal then saves a checkpoint after the current step and stops. Signals that land
+    SIGTERM handler (training/console.py) then saves a checkpoint after the current step and stops. Signals that land
     outside the trainer (before it starts, after it returns) only count here."""
 
     def __init__(self, seconds: float):

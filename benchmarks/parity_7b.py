@@ -28,7 +28,6 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_ALLOCATOR", "platform")  # give memory 
 import argparse  # noqa: E402
 import datetime  # noqa: E402
 import gc  # noqa: E402
-import json  # noqa: E402
 import platform  # noqa: E402
 import shutil  # noqa: E402
 import sys  # noqa: E402
@@ -156,15 +155,9 @@ def main(argv=None) -> int:
                   attention=a.attention, seq_len=cfg.seq_len(), results=rows, times_s=times)
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, f"parity_{a.size}.json")
-    old = []
-    if os.path.isfile(path):
-        with open(path) as f:
-            old = json.load(f)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    with open(tmp, "w") as f:
-        json.dump(old + [record], f, indent=2)
-    os.replace(tmp, path)
-    print(f"appended to {path}")
+    from benchmarks.common import append_record
+
+    append_record(path, record, indent=2)
     return 0
 
 

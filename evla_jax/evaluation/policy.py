@@ -124,10 +124,9 @@ class BlindPolicy(_HostCall):
 
 # ----------------------------------------------------------------------------- test policies
 
-class ZeroPolicy(_HostCall):
-    """Zero actions (delta: stand still, gripper closed). Its success rate must be 0%."""
+class _Blind(_HostCall):
+    """A test policy: no camera, no instructions, delta actions in chunks of `chunk_len`."""
 
-    name = "zero"
     needs_images = False
     needs_wrist = False
     image_size = None
@@ -135,10 +134,19 @@ class ZeroPolicy(_HostCall):
 
     def __init__(self, chunk_len: int = K_DEFAULT, action_dim: int = D_DEFAULT):
         self.chunk_len, self.action_dim = chunk_len, action_dim
-        self.cache_key = ("zero", chunk_len, action_dim)
 
     def bind(self, instructions):
         pass
+
+
+class ZeroPolicy(_Blind):
+    """Zero actions (delta: stand still, gripper closed). Its success rate must be 0%."""
+
+    name = "zero"
+
+    def __init__(self, chunk_len: int = K_DEFAULT, action_dim: int = D_DEFAULT):
+        super().__init__(chunk_len, action_dim)
+        self.cache_key = ("zero", chunk_len, action_dim)
 
     def batch_params(self, task, keys, backend):
         return ()
@@ -207,25 +215,18 @@ def _mjx_recorder(task):
     return run
 
 
-class ExpertPolicy(_HostCall):
+class ExpertPolicy(_Blind):
     """Replays the scripted expert's recorded actions (see the module docstring).
     After each batch, `last_success` / `last_length` hold the expert's own outcomes."""
 
     name = "expert"
-    needs_images = False
-    needs_wrist = False
-    image_size = None
-    action_mode = "delta"
 
     def __init__(self, chunk_len: int = K_DEFAULT, action_dim: int = D_DEFAULT):
         if action_dim != 7:
             raise ValueError(f"the scripted expert acts in 7 dims, not action_dim={action_dim}")
-        self.chunk_len, self.action_dim = chunk_len, action_dim
+        super().__init__(chunk_len, action_dim)
         self.cache_key = ("expert", chunk_len)
         self.last_success = self.last_length = None
-
-    def bind(self, instructions):
-        pass
 
     def batch_params(self, task, keys, backend):
         if task is None:

@@ -107,7 +107,7 @@ def main(argv=None):
     print("\nsuccesses (the env's predicate) and those in which the object rose > 10 mm (a grasp, not a push):")
     for name, r in rows.items():
         print(f"  {name}: {r['successes']}/{len(r['policy'])}, lifted {r['successes_lifted']}")
-    rec = {**common.record_header("failure_anatomy.py", argv, "CPU only, MuJoCo C"),
+    rec = {**common.record_header("experiments/failures/failure_anatomy.py", argv, "CPU only, MuJoCo C"),
            "checkpoint": os.path.abspath(a.checkpoint), "stream": a.stream, "seed": seed, "ensembler": a.ensembler,
            "tasks": rows}
     common.write_record(a.out, rec)

@@ -85,7 +85,7 @@ def main(argv=None):
     print(f"\n{'perturbation':<13}" + "".join(f"{k[:22]:>24}" for k in names))
     for r in rows:
         print(f"{r['perturbation']:<13}" + "".join(f"{r[k]:>21}/{n * batches}" for k in names))
-    rec = {**common.record_header("grasp_tolerance.py", argv, "CPU only, MuJoCo C"),
+    rec = {**common.record_header("experiments/failures/grasp_tolerance.py", argv, "CPU only, MuJoCo C"),
            "episodes": n * batches, "seed": a.seed, "wall_s": round(time.time() - t0, 1),
            "perturbations": {k: PERTURB[k] for k in a.perturb}, "rows": rows}
     common.write_record(a.out, rec)

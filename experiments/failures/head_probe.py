@@ -74,7 +74,7 @@ def main(argv=None):
         for i, c in enumerate(r["calls"]):
             print(f"{i:>4} {f(c['cont_mm']):>22} {f(c['disc_mm']):>22} {f(c['diff_mm']):>20} "
                   f"{c['grip_cont']:.2f}/{c['grip_disc']:.2f} {c['disc_zero_share']:>8.2f}")
-    common.write_record(a.out, {**common.record_header("head_probe.py", argv), "checkpoint": a.checkpoint,
+    common.write_record(a.out, {**common.record_header("experiments/failures/head_probe.py", argv), "checkpoint": a.checkpoint,
                                 "task": a.task, "seed": a.seed, "rows": rows})
 
 

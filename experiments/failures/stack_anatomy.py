@@ -206,7 +206,7 @@ def main(argv=None) -> dict:
     rows = [row for kind, r in runs.items() for row in rows_of(kind, r, labels)]
     summary = summarize(rows)
     print_tables(rows, summary)
-    rec = {**common.record_header("stack_anatomy.py", argv, "CPU only, MuJoCo C"),
+    rec = {**common.record_header("experiments/failures/stack_anatomy.py", argv, "CPU only, MuJoCo C"),
            "backend": {"sim": "MuJoCo C", "jax": jax.default_backend()},
            "checkpoint": os.path.abspath(a.checkpoint), "task": TASK, "seeds": seeds, "episodes": a.episodes,
            "ensembler": a.ensembler, "counterfactual": {"binarize_grip": a.binarize_grip, "assist_lift": a.assist_lift},

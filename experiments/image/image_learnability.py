@@ -187,7 +187,7 @@ def main(argv=None):
             runs.append(fit(policy, task, lr=lr, steps=a.steps, layouts=a.layouts, test_layouts=a.test_layouts,
                             frames_per_layout=a.frames_per_layout, variant=variant, vis_lr=a.vis_lr, b2=a.b2,
                             start_jitter=a.start_jitter, eval_every=a.eval_every))
-            common.write_record(a.out, {**common.record_header("image_learnability.py", argv),
+            common.write_record(a.out, {**common.record_header("experiments/image/image_learnability.py", argv),
                                         "checkpoint": a.checkpoint, "runs": runs})
     print(f"\n{'variant':>16} {'lr':>8} {'T':>3} {'test L1':>8} {'constant':>8} {'corr x':>7} {'corr y':>7}")
     for r in runs:

@@ -167,7 +167,7 @@ def main(argv=None):
                 f = row["features"]
                 line += f" | ridge R2 towers {f['towers']['r2']} projected {f['projected']['r2']} pixels {f['pixels']['r2']}"
             print(line, flush=True)
-    common.write_record(a.out, {**common.record_header("image_probe.py", argv), "checkpoint": a.checkpoint,
+    common.write_record(a.out, {**common.record_header("experiments/image/image_probe.py", argv), "checkpoint": a.checkpoint,
                                 "seed": a.seed, "episodes": a.episodes, "rows": rows})
 
 

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import json
 import os
 import platform
 import sys
@@ -51,12 +50,9 @@ def main(argv=None):
                        f"({os.cpu_count()} cores)")
     print(labels.markdown(rep))
     print(f"{rep['seconds']} s on {rep['machine']}")
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    tmp = out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(rep, f, indent=1)
-    os.replace(tmp, out)
-    print(f"wrote {out}")
+    from benchmarks.common import write_record
+
+    write_record(out, rep)
     return rep
 
 
