@@ -67,7 +67,7 @@ for st in "$@"; do
     recipe)  lim=$RECIPE_S;  cmd=(python benchmarks/gpu_recipe.py --platform $P $Q --out "$OUT/recipe.json" --work /tmp/evla_recipe);;
     render)  lim=$RENDER_S;  cmd=(python benchmarks/sim.py --platform $P --stages render --sizes 64 128 --out "$OUT/sim_render.json");;
     train)   lim=$TRAIN_S;   export OUT QUICK SIZE_A SIZE_B TORCH TS TW
-             cmd=(bash -c "set -u; $(declare -f train_rows); train_rows");;
+             cmd=(bash -c "set -u; $(declare -f train_rows); train_rows"); desc="train_rows (benchmarks/train_step.py, a process a row)";;
     simbench) lim=$SIMBENCH_S; cmd=(python benchmarks/sim.py --platform $P "${N[@]}" --out "$OUT/sim_gpu.json");;
     eval)    lim=$EVAL_S;    cmd=(python benchmarks/eval.py --platform $P "${ENVS[@]}" --ensemblers adahorizon --out "$OUT/eval_gpu.json");;
     latency) lim=$LATENCY_S; cmd=(env XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 python benchmarks/policy_latency.py --size=$SIZE_B --variants=$LVAR --batches=1
@@ -76,7 +76,7 @@ for st in "$@"; do
                                     --total_s $((PIPELINE_S - 15)));;
     *) echo "unknown stage $st: use profile, recipe, render, train, simbench, eval, latency, pipeline"; continue;;
   esac
-  echo "== $st (limit ${lim}s, t=${SECONDS}s): ${cmd[*]}"
+  echo "== $st (limit ${lim}s, t=${SECONDS}s): ${desc:-${cmd[*]}}"; desc=
   timeout -k 10 "$lim" "${cmd[@]}" > "$OUT/$st.log" 2>&1
   rc=$?
   grep -Ev "$FILTER" "$OUT/$st.log" | tail -22
