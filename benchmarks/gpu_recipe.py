@@ -47,6 +47,12 @@ def parse_args(argv=None):
     p.add_argument("--train_steps", type=int, default=None)
     p.add_argument("--eval_episodes", type=int, default=None, help="episodes in the one eval batch")
     p.add_argument("--eval_s", type=float, default=None)
+    p.add_argument("--eval_suites", default=None,
+                   help="suite:episodes_per_task,... in the one eval batch (default ood_env:20,ood_tasks:60,real:40, in batches of --eval_batch; "
+                        "quick: real:2); --eval_episodes then is ignored")
+    p.add_argument("--eval_batch", type=int, default=240, help="envs per eval batch (one program for all)")
+    p.add_argument("--eval_stream", choices=["eval", "val"], default="eval",
+                   help="eval: the final evaluation seeds (config.eval.seed); val: the validation seeds (choose recipes there)")
     p.add_argument("--seed", type=int, default=7)
     a = p.parse_args(argv)
     q = a.quick
@@ -56,7 +62,8 @@ def parse_args(argv=None):
     a.collect_s, a.collect_envs = d(a.collect_s, 60, 110), d(a.collect_envs, 4, 1024)
     a.collect_episodes = d(a.collect_episodes, 2, 200)
     a.train_s, a.train_steps = d(a.train_s, 40, 200), d(a.train_steps, 4, 6000)
-    a.eval_episodes, a.eval_s = d(a.eval_episodes, 4, 600), d(a.eval_s, 40, 150)
+    a.eval_episodes, a.eval_s = d(a.eval_episodes, 4, 600), d(a.eval_s, 40, 200)
+    a.eval_suites = d(a.eval_suites, "real:2,ood_env:1", "ood_env:20,ood_tasks:60,real:40")
     return a
 
 
@@ -92,7 +99,9 @@ def main(argv=None):
     config.collect.val_episodes, config.train.eval_every = 0, 0  # no held-out collection inside training
     mcfg = trainer.model_config_from(config)
     suite = config.collect.suite
-    tasks = [t for t in sim_tasks.suite(suite) if not a.tasks or t.name in a.tasks.split(",")]
+    # the training tasks as the pipeline collects them (config.collect.appearance: the `:gpu` recipe
+    # collects half of its episodes under the training looks, ranges disjoint from ood_env's)
+    tasks = [t for t in pipeline._collect_tasks(config) if not a.tasks or t.name in a.tasks.split(",")]
     name = pipeline._dataset_names(config)[0][0]
     ds = MemoryDataset(name, image_size=mcfg.image_size, wrist=bool(config.collect.get("wrist", False)))
     counter = jax_cache.CompileCounter().start()
@@ -148,31 +157,78 @@ def main(argv=None):
                note="3F per step (forward + both backward matmuls); peaks of an H100 (train_step.py)")
     except Exception as e:  # the figure is optional; the evaluation still runs
         finish("flops", t0, error=f"{type(e).__name__}: {e}"[:300])
-    # ---- eval: one batch mixing every task, through the one program
+    # ---- eval: one batch mixing every task of every suite, through the one program, on the
+    # evaluation stream (seeds disjoint from collection's config.seed and validation's)
     t0 = time.monotonic()
     policy = eval_policy.load_policy(config.workdir)
-    policy.bind([t.instruction for t in tasks])
-    n = a.eval_episodes
-    idx = np.arange(n) % len(tasks)
-    ep = np.arange(n) // len(tasks)
-    names = [t.name for t in sim_tasks.suite(suite)]
-    keys = jax.numpy.concatenate([rollout.episode_keys(a.seed, suite, names.index(tasks[i].name), [e])
-                                  for i, e in zip(idx, ep)])
-    groups = [control.Group(get_ensembler("ar"), n)]
-    mix = [tasks[i] for i in idx]
-    if backend == "mjx":
-        res = rollout.run_batch_mjx(policy, groups, mix, idx, keys, render_size=policy.image_size or 64)
-        rate = {t.name: float(res.success[idx == i].mean()) for i, t in enumerate(tasks)}
-        k = int(res.success.sum())
-    else:  # MuJoCo C runs one task per batch
-        rate, k = {}, 0
-        for i, t in enumerate(tasks):
-            m = idx == i
-            g = [control.Group(get_ensembler("ar"), int(m.sum()))]
-            r = rollout.run_batch_cpu(policy, g, t, i, keys[m], render_size=policy.image_size or 64)
-            rate[t.name], k = float(r.success.mean()), k + int(r.success.sum())
-    finish("eval", t0, episodes=n, successes=k, success_rate=k / n, ci95=report.wilson(k, n), per_task=rate,
-           program_compiles=counter.compiles_of("_rollout_program"), budget_s=a.eval_s)
+    seed = pipeline.eval_seed(config) if a.eval_stream == "eval" else pipeline.val_seed(config)
+    mix, keys, rows = [], [], []  # rows: (suite, task name) per env
+    for item in a.eval_suites.split(","):
+        sname, per = item.split(":")
+        names = [t.name for t in sim_tasks.suite(sname)]
+        for ti, t in enumerate(sim_tasks.suite(sname)):
+            if a.tasks and t.name not in a.tasks.split(","):  # --tasks filters every suite
+                continue
+            mix += [t] * int(per)
+            keys.append(rollout.episode_keys(seed, sname, names.index(t.name), list(range(int(per)))))
+            rows += [(sname, t.name)] * int(per)
+    keys = jax.numpy.concatenate(keys)
+    uniq = list(dict.fromkeys((r, t.instruction) for r, t in zip(rows, mix)))
+    policy.bind([ins for _, ins in uniq])
+    idx = np.asarray([uniq.index((r, t.instruction)) for r, t in zip(rows, mix)], np.int32)
+    n = len(mix)
+    ens = str(config.eval.get("ensembler", "ar") or "ar")
+    success, done = np.zeros(n, bool), np.zeros(n, bool)
+    B = min(n, a.eval_batch)  # every batch the same N: one compiled program for every suite
+
+    def summarize():
+        suites = {}
+        for sname in dict.fromkeys(r[0] for r in rows):
+            m = np.asarray([r[0] == sname for r in rows]) & done
+            if not m.any():
+                continue
+            k_s, n_s = int(success[m].sum()), int(m.sum())
+            per_task = {}
+            for t in dict.fromkeys(r[1] for r in rows if r[0] == sname):
+                mt = m & np.asarray([r[1] == t for r in rows])
+                per_task[t] = f"{int(success[mt].sum())}/{int(mt.sum())}"
+            suites[sname] = dict(episodes=n_s, successes=k_s, success_rate=k_s / n_s,
+                                 ci95=report.wilson(k_s, n_s), per_task=per_task)
+        return suites
+
+    for lo in range(0, n, B):
+        sel = np.arange(lo, lo + B) % n  # the last batch is padded with repeats (not counted twice)
+        if backend == "mjx":
+            g = [control.Group(get_ensembler(ens), B)]
+            res = rollout.run_batch_mjx(policy, g, [mix[i] for i in sel], idx[sel], keys[sel],
+                                        render_size=policy.image_size or 64)
+            new = np.asarray(res.success)
+        else:  # MuJoCo C runs one task per batch
+            new = np.zeros(B, bool)
+            for u in np.unique(idx[sel]):
+                m = idx[sel] == u
+                g = [control.Group(get_ensembler(ens), int(m.sum()))]
+                r = rollout.run_batch_cpu(policy, g, mix[int(sel[m][0])], int(u), keys[sel[m]],
+                                          render_size=policy.image_size or 64)
+                new[m] = r.success
+        first = ~done[sel] & (np.arange(B) < n - lo)
+        success[sel[first]], done[sel[first]] = new[first], True
+        suites = summarize()
+        k, m_done = int(success[done].sum()), int(done.sum())
+        # the record after every batch (a budget cut keeps what was done); counters not reset
+        s["stages"]["eval"] = dict(wall_s=round(time.monotonic() - t0, 1), compiles=counter.compiles,
+                                   cache_hits=counter.hits, compile_s=round(counter.seconds, 1),
+                                   episodes=m_done, planned=n, successes=k, success_rate=k / m_done,
+                                   ci95=report.wilson(k, m_done), suites=suites, ensembler=ens,
+                                   seed_stream=a.eval_stream, seed=seed, batch=B,
+                                   program_compiles=counter.compiles_of("_rollout_program"), budget_s=a.eval_s)
+        s["total_s"] = round(time.monotonic() - t_all, 1)
+        write_json(a.out, s)
+        log(f"eval {m_done}/{n} episodes: {k} successes; " + "; ".join(
+            f"{x}: {r['successes']}/{r['episodes']}" for x, r in suites.items()))
+    for sname, r in suites.items():
+        log(f"eval {sname}: {r['successes']}/{r['episodes']} = {100 * r['success_rate']:.1f}% "
+            f"[{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}]  {r['per_task']}")
     counter.stop()
     print("\n========== gpu_recipe ==========")
     print(f"device {s['device']}  backend {backend}  total {s['total_s']} s  cache {cache}")
