@@ -98,7 +98,6 @@ def main(argv=None):
     config.data.source, config.eval.enabled, config.seed = "memory", False, a.seed
     config.collect.val_episodes, config.train.eval_every = 0, 0  # no held-out collection inside training
     mcfg = trainer.model_config_from(config)
-    suite = config.collect.suite
     # the training tasks as the pipeline collects them (config.collect.appearance: the `:gpu` recipe
     # collects half of its episodes under the training looks, ranges disjoint from ood_env's)
     tasks = [t for t in pipeline._collect_tasks(config) if not a.tasks or t.name in a.tasks.split(",")]
