@@ -12,23 +12,30 @@
 #            N 4096 1024, 64 and 128 px                           -> $OUT/gpu_sim_profile.json (+ .log)
 #   recipe   benchmarks/gpu_recipe.py: collect on MJX, train `small` from memory, evaluate 600
 #            episodes on MJX in one program, train-step steps/s and bf16 fraction -> $OUT/recipe.json
+#   physics  benchmarks/gpu_sim_profile.py --stages physics: the physics variants alone (solver and
+#            line-search iterations, substeps, contact pairs), each timed at N=4096 and checked by
+#            the expert's success and MJX vs MuJoCo C (PHYSICS_S, 3x the stage's own budget)
 #   render   benchmarks/sim.py --stages render: the CPU renderer (new vs prev vs mjx.ray), one core
 #                                                                  -> $OUT/sim_render.json
-# The persistent XLA cache lives in $OUT/xla_cache unless EVLA_JAX_CACHE says otherwise (a second
-# stage reuses the first's compiles; it comes back with $OUT only if small: delete it there if not).
+# The persistent XLA cache lives in the repo's .xla_cache (git-ignored) unless EVLA_JAX_CACHE says
+# otherwise: a second stage reuses the first's compiles, and it comes back as $OUT/xla_cache.tgz
+# (when under 28 MB: with the 34 MB of wheels, a carry holds 64 MiB) so that the next call can carry it (run's carry: [".wheels", ".xla_cache"],
+# after `mkdir -p .xla_cache && tar -xzf <files_at>/xla_cache.tgz -C .xla_cache` here). Its entries
+# are keyed by the program, the jax version and the card, so a changed program simply misses.
 set -u
 cd "$(dirname "$0")/.."
 OUT=${OUT:-/tmp/gpu_run_out}; mkdir -p "$OUT"
 QUICK=${QUICK:-0}
 if [ "$QUICK" = 1 ]; then
   export JAX_PLATFORMS=cpu; Q=--quick; P=cpu
-  PROFILE_S=${PROFILE_S:-170}; RECIPE_S=${RECIPE_S:-400}; RENDER_S=${RENDER_S:-170}
+  PROFILE_S=${PROFILE_S:-170}; RECIPE_S=${RECIPE_S:-400}; RENDER_S=${RENDER_S:-170}; PHYSICS_S=${PHYSICS_S:-170}
 else
   source benchmarks/gpu_setup.sh
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
   Q=; P=gpu
-  PROFILE_S=${PROFILE_S:-330}; RECIPE_S=${RECIPE_S:-540}; RENDER_S=${RENDER_S:-90}
-  export EVLA_JAX_CACHE=${EVLA_JAX_CACHE:-$OUT/xla_cache}
+  PROFILE_S=${PROFILE_S:-330}; RECIPE_S=${RECIPE_S:-540}; RENDER_S=${RENDER_S:-90}; PHYSICS_S=${PHYSICS_S:-320}
+  export EVLA_JAX_CACHE=${EVLA_JAX_CACHE:-$PWD/.xla_cache}
+  mkdir -p "$EVLA_JAX_CACHE"; echo "xla cache $EVLA_JAX_CACHE: $(find "$EVLA_JAX_CACHE" -type f | wc -l) entries carried"
 fi
 export PYTHONUNBUFFERED=1
 FILTER='warp|FutureWarning|DeprecationWarning|warnings.warn|^\{'
@@ -38,8 +45,9 @@ for st in "$@"; do
   case $st in
     profile) lim=$PROFILE_S; cmd=(python benchmarks/gpu_sim_profile.py --platform $P $Q --out "$OUT/gpu_sim_profile.json");;
     recipe)  lim=$RECIPE_S;  cmd=(python benchmarks/gpu_recipe.py --platform $P $Q --out "$OUT/recipe.json" --work /tmp/evla_recipe);;
+    physics) lim=$PHYSICS_S; cmd=(python benchmarks/gpu_sim_profile.py --platform $P $Q --stages physics --budget_scale 3 --out "$OUT/gpu_sim_physics.json");;
     render)  lim=$RENDER_S;  cmd=(python benchmarks/sim.py --platform $P --stages render --sizes 64 128 --out "$OUT/sim_render.json");;
-    *) echo "unknown stage $st: use profile, recipe, render"; continue;;
+    *) echo "unknown stage $st: use profile, recipe, physics, render"; continue;;
   esac
   echo "== $st (limit ${lim}s, t=${SECONDS}s): ${cmd[*]}"
   timeout -k 10 "$lim" "${cmd[@]}" > "$OUT/$st.log" 2>&1
@@ -47,7 +55,9 @@ for st in "$@"; do
   grep -Ev "$FILTER" "$OUT/$st.log" | tail -22
   echo "== $st: rc=$rc (124 = its limit) in $((SECONDS - t0))s"
 done
-if [ "$QUICK" != 1 ] && [ -d "$OUT/xla_cache" ]; then
-  echo "xla_cache: $(du -sh "$OUT/xla_cache" | cut -f1) (rm -rf \$OUT/xla_cache if it is too big to come back)"
+if [ "$QUICK" != 1 ] && [ -d "$EVLA_JAX_CACHE" ]; then
+  size=$(du -sm "$EVLA_JAX_CACHE" | cut -f1)
+  if [ "$size" -le 28 ]; then tar -czf "$OUT/xla_cache.tgz" -C "$EVLA_JAX_CACHE" .; fi
+  echo "xla_cache: ${size} MB ($([ "$size" -le 28 ] && echo "returned as \$OUT/xla_cache.tgz" || echo "too big to return"))"
 fi
 echo "== total ${SECONDS}s"
