@@ -35,6 +35,10 @@ def base_config() -> ml_collections.ConfigDict:
     # "rlds": datasets under data_dir (TensorFlow reads them); "memory": the sim expert's episodes
     # collected in this process into RAM (config.collect; no TensorFlow, nothing written)
     c.data.source = "rlds"
+    # source="memory" only: every frame placed on the accelerator once, each batch drawn and
+    # transformed inside the jitted train step (data/device.py), within device_budget_gib
+    c.data.device_resident = False
+    c.data.device_budget_gib = 16.0
 
     c.loss = ml_collections.ConfigDict()
     c.loss.l1_weight = 1.0

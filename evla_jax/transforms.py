@@ -210,7 +210,8 @@ class PolicyTransform:
         """Loader batch -> (Observation, targets: actions "B K D" normalized float32, action_ids
         "B K D" int32, pad_mask "B K" bool; waypoint "B 3" when `waypoint` is on and the batch has
         one: without it the loss says what is missing). Augments on the
-        default device."""
+        default device. Also traceable inside a jit (the device-resident path, data/device.py)
+        when the batch holds tokens / token_mask / action_start instead of instruction strings."""
         return self._batch(batch, rng, self.augment, self.proprio_noise)
 
     def eval_batch(self, batch: dict) -> Tuple[Observation, dict]:
@@ -223,9 +224,14 @@ class PolicyTransform:
         b, k, d = actions.shape
         if (k, d) != (self.chunk, self.action_dim):
             raise ValueError(f"batch actions are {actions.shape}, the model wants (B, {self.chunk}, {self.action_dim})")
-        ds_idx = np.asarray(batch.get("dataset_index", np.zeros((b,), np.int32)))
-        if ds_idx.size and (ds_idx.min() < 0 or ds_idx.max() >= len(self.statistics)):
-            raise ValueError(f"dataset_index {ds_idx.max()} has no statistics (have {len(self.statistics)})")
+        ds_idx = batch.get("dataset_index", np.zeros((b,), np.int32))
+        try:
+            ds_idx = np.asarray(ds_idx)
+        except jax.errors.TracerArrayConversionError:  # drawn inside a jit: data/device.py checked them
+            pass
+        else:
+            if ds_idx.size and (ds_idx.min() < 0 or ds_idx.max() >= len(self.statistics)):
+                raise ValueError(f"dataset_index {ds_idx.max()} has no statistics (have {len(self.statistics)})")
         if self.use_wrist and "wrist_image" not in batch:
             raise KeyError("use_wrist=True but the batch has no wrist_image: make_dataset(..., wrist=True)")
         out = _device_batch(
@@ -233,7 +239,10 @@ class PolicyTransform:
             batch["proprio"] if self.use_proprio else None, jnp.asarray(ds_idx), rng, self._st,
             size=self.image_size, cfg=augment, scale=self.eval_crop_scale, vocab=self.vocab_size,
             use_wrist=self.use_wrist, use_proprio=self.use_proprio, proprio_noise=proprio_noise)
-        tokens, mask, start = self.tokenize(batch["instruction"])
+        if "tokens" in batch:  # already tokenized (data/device.py: rows of this tokenize's table)
+            tokens, mask, start = batch["tokens"], batch["token_mask"], batch["action_start"]
+        else:
+            tokens, mask, start = self.tokenize(batch["instruction"])
         obs = Observation(image=out["image"], tokens=tokens, token_mask=mask, action_start=start,
                           wrist_image=out["wrist_image"], proprio=out["proprio"])
         targets = {"actions": out["actions"], "action_ids": out["action_ids"],

@@ -72,6 +72,7 @@ class DataIterator:
             raise ValueError(f"batch_size={batch_size} (global) is not divisible by host_count={host_count}")
         self.batch_size, self.chunk, self.seed = batch_size // host_count, int(chunk), int(seed)
         self.image_size, self.wrist = image_size, bool(wrist)
+        self.head_repeat, self.head_frames = int(head_repeat), int(head_frames)
         self.host_index, self.host_count = int(host_index), int(host_count)
         self.datasets = [open_dataset(s, self.wrist) for s in self.specs]
         self.hashes = [dataset_key(s, d.dataset_hash) for s, d in zip(self.specs, self.datasets)]
@@ -166,6 +167,11 @@ class DataIterator:
     def _make_batch(self) -> dict:
         picks = [self._mixture.next() for _ in range(self.batch_size)]
         self._batches += 1
+        return self.batch_of(picks)
+
+    def batch_of(self, picks) -> dict:
+        """The batch of the frames `picks` [(dataset_index, Episode, step), ...], in the layout of
+        the module docstring; data/device.py builds its device-resident frames with it."""
         batch = {
             "image": self._decode(picks, wrist=False),
             "proprio": np.stack([ep.proprio[t] for _, ep, t in picks]),

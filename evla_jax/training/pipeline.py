@@ -422,7 +422,12 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
                                                     str(config.data.get("proprio_noise_dims", "")))
     transform = PolicyTransform.from_config(mcfg, stats, tokenizer, **overrides)
     transform.check_datasets([n for n, _ in names])
-    source = TransformSource(make_iterator, transform, config.seed, kind=kind)
+    if config.data.get("device_resident", False):  # every frame on the device, batches drawn in the step
+        from evla_jax.data.device import device_source
+
+        source = device_source(config, kind, make_iterator, transform, log)
+    else:
+        source = TransformSource(make_iterator, transform, config.seed, kind=kind)
     os.makedirs(config.workdir, exist_ok=True)
     stats_path = save_statistics(stats, os.path.join(config.workdir, "dataset_statistics.json"))
     with open(stats_path) as f:

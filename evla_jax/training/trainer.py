@@ -35,6 +35,7 @@ class Built:
     mesh: Any
     tx: Any
     step_fn: Callable
+    train_step: Callable | None = None  # step_fn unjitted (device_step_fn fuses a batch draw into it)
 
 
 def trainable_filter_for(mcfg):
@@ -83,7 +84,22 @@ def build(config, mesh=None, preprocess: Callable | None = None, init_params: Ca
     step = make_train_step(graphdef, tx, eos_id=mcfg.eos_id, vocab_size=mcfg.vocab_size,
                            loss_config=loss_cfg, preprocess=preprocess)
     step_fn = jax.jit(step, donate_argnums=(0,), out_shardings=(state_shardings, shd.replicated(mesh)))
-    return Built(mcfg, graphdef, state, state_shardings, mesh, tx, step_fn)
+    return Built(mcfg, graphdef, state, state_shardings, mesh, tx, step_fn, step)
+
+
+def device_step_fn(built: Built, source) -> Callable:
+    """step(state, arrays) -> (state, metrics): the batch drawn, gathered and transformed on the
+    device (`source.batch(arrays, step)`, data/device.py) inside the jitted train step, sharded
+    over the mesh's batch axes as shard_batch places a host batch; no host batch per step."""
+    mesh = built.mesh
+
+    def fused(state, arrays):
+        batch = source.batch(arrays, state.step)
+        batch = jax.tree_util.tree_map(
+            lambda x: jax.lax.with_sharding_constraint(x, shd.batch_sharding(mesh, x.ndim)), batch)
+        return built.train_step(state, *batch)
+
+    return jax.jit(fused, donate_argnums=(0,), out_shardings=(built.state_shardings, shd.replicated(mesh)))
 
 
 def _trim_metrics(path: str, start: int) -> None:
@@ -241,6 +257,16 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
         source = FakeSource(mcfg, config.train.batch_size, seed=config.seed, position=pos)
     elif data_pos and hasattr(source, "restore"):
         source.restore(data_pos)
+    step_fn = built.step_fn
+    on_device = hasattr(source, "batch") and hasattr(source, "place")  # data/device.DeviceSource
+    if on_device:
+        step_fn = device_step_fn(built, source)
+        source.place(mesh)
+
+    def next_args():
+        if on_device:
+            return (source.advance(),)
+        return shd.shard_batch(next(source), mesh)
 
     history = []
     budget_s = float(config.train.get("time_budget_s", 0) or 0)  # 0: no limit
@@ -278,18 +304,17 @@ def run(config, source: Iterator | None = None, statistics: dict | None = None,
     inflight = console.InFlight(on_done)
     with console.CtrlC(ckpt.directory) as stop:
         while micro < total_micro:
-            obs, targets = next(source)
-            obs, targets = shd.shard_batch((obs, targets), mesh)
+            args = next_args()
             if bar is None:  # the first call traces and compiles; the ETA starts after it
-                log("compiling the train step...")
+                log("compiling the train step..." + (" (batches drawn on the device)" if on_device else ""))
                 t_compile = time.perf_counter()
-                state, metrics = console.first_call(built.step_fn, (state, obs, targets), stop)
+                state, metrics = console.first_call(step_fn, (state, *args), stop)
                 log(f"compiled in {time.perf_counter() - t_compile:.0f} s")
                 bar = tqdm(total=total_micro, initial=start, disable=not progress, dynamic_ncols=True,
                            desc=config.name)
                 clock["t"] = time.perf_counter()
             else:
-                state, metrics = built.step_fn(state, obs, targets)
+                state, metrics = step_fn(state, *args)
             micro += 1
             inflight.push(micro, metrics, log=micro % max(config.train.log_every, 1) == 0
                           or micro == total_micro)
