@@ -126,6 +126,7 @@ def main(argv=None):
     config.optim.warmup_steps = min(int(config.optim.warmup_steps), steps // 10)
     config.train.log_every = min(25, steps)
     config.data.shuffle_buffer = max(int(config.data.shuffle_buffer), ds.num_steps)
+    config.data.device_resident = True  # every frame on the device, batches drawn in the step (data/device.py)
     with BudgetStop(a.train_s - 5) as stop:
         out = pipeline.train_from_config(config, log=log, memory={ds.name: ds}, progress=False)
     hist = out["train"]["history"]
