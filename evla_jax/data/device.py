@@ -32,6 +32,8 @@ from typing import Callable, Dict, List, Optional
 
 import numpy as np
 
+from evla_jax.data.sampler import host_episodes
+
 _TAG_DRAW = 0x44524157  # the draw's key: its own stream beside the transform's (seed + 1)
 PROMPT_KEYS = ("tokens", "token_mask", "action_start")
 
@@ -105,13 +107,15 @@ class DeviceFrames:
         lengths = []
         for k, ds in enumerate(it.datasets):
             ls = []
-            for e in it._mixture.streams[k].ids:
+            for e in host_episodes(ds.num_episodes, it.host_index, it.host_count, it.names[k]):  # the loader's
                 ep = ds.episode(int(e), it.chunk)
                 ls.append(len(ep))
                 if not len(ep):
                     continue
                 b = it.batch_of([(k, ep, t) for t in range(len(ep))])
                 for key, v in b.items():
+                    if v is None:  # an optional field this dataset does not have: absent on both paths
+                        continue
                     if key == "instruction":
                         ids = [text_id.setdefault(s, len(text_id)) for s in v]
                         v = np.asarray(ids, np.int32)
@@ -128,6 +132,12 @@ class DeviceFrames:
         frames = {}
         for key in list(parts):
             frames[key] = np.concatenate(parts.pop(key))  # one field at a time: the host holds 2 copies at most
+        n = sum(int(ls.sum()) for ls in lengths)
+        ragged = {k: len(v) for k, v in frames.items() if len(v) != n}
+        if ragged:
+            raise ValueError(f"loader batch fields {ragged} have rows for only some of the {n} frames (a field "
+                             f"present in some datasets only): give every dataset the field, or train with "
+                             f"config.data.device_resident=False")
         tokens, mask, start = (np.asarray(x) for x in tokenize(instructions))
         prompts = {"tokens": tokens.astype(np.int32), "token_mask": mask.astype(bool),
                    "action_start": start.astype(np.int32)}
