@@ -36,6 +36,8 @@ from evla_jax.data.sampler import host_episodes
 
 _TAG_DRAW = 0x44524157  # the draw's key: its own stream beside the transform's (seed + 1)
 PROMPT_KEYS = ("tokens", "token_mask", "action_start")
+_FIX = ("raise the budget if the device has room, collect fewer episodes or smaller images, or train "
+        "from the host loader (config.data.device_resident=False)")
 
 
 def sampling_table(episode_lengths: List[np.ndarray], head_repeat: int, head_frames: int):
@@ -97,14 +99,14 @@ class DeviceFrames:
         self._index = None
 
     @classmethod
-    def from_loader(cls, it, tokenize: Callable) -> "DeviceFrames":
+    def from_loader(cls, it, tokenize: Callable, budget_bytes: Optional[float] = None) -> "DeviceFrames":
         """Every frame of this host's episodes of loader.DataIterator `it` (not iterated: its
         datasets, episode ids, head_repeat / head_frames and batch_of are read), instructions
-        through `tokenize(list of str) -> (tokens, token_mask, action_start)`."""
+        through `tokenize(list of str) -> (tokens, token_mask, action_start)`; raises as soon as
+        the frames read pass `budget_bytes` (before the host holds them all)."""
         parts: Dict[str, list] = {}
-        instructions: List[str] = []
         text_id: Dict[str, int] = {}
-        lengths = []
+        lengths, held = [], 0
         for k, ds in enumerate(it.datasets):
             ls = []
             for e in host_episodes(ds.num_episodes, it.host_index, it.host_count, it.names[k]):  # the loader's
@@ -127,6 +129,12 @@ class DeviceFrames:
                             f"device-resident path carries those (and the instruction strings); "
                             f"make it an array or train with config.data.device_resident=False")
                     parts.setdefault(key, []).append(v)
+                    held += v.nbytes
+                if budget_bytes is not None and held > budget_bytes:
+                    raise ValueError(
+                        f"the device-resident data pass config.data.device_budget_gib="
+                        f"{budget_bytes / 2**30:.2f} after {sum(map(len, parts.get('actions', [])))} "
+                        f"frames of {it.names[k]!r}: {_FIX}")
             lengths.append(np.asarray(ls, np.int64))
         instructions = list(text_id)
         frames = {}
@@ -159,9 +167,7 @@ class DeviceFrames:
         if n > budget_bytes:
             raise ValueError(
                 f"the device-resident data need {n / 2**30:.2f} GiB ({self.describe()}), over "
-                f"config.data.device_budget_gib={budget_bytes / 2**30:.2f}: raise the budget if the "
-                f"device has room, collect fewer episodes or smaller images, or train from the host "
-                f"loader (config.data.device_resident=False)")
+                f"config.data.device_budget_gib={budget_bytes / 2**30:.2f}: {_FIX}")
         limit = None
         try:
             limit = (device.memory_stats() or {}).get("bytes_limit") if device is not None else None
@@ -274,12 +280,12 @@ def device_source(config, kind: str, make_iterator: Callable, transform, log=pri
     if jax.process_count() > 1:
         raise ValueError(f"config.data.device_resident=True runs on one host, this run has "
                          f"{jax.process_count()}: use device_resident=False")
+    budget = float(config.data.get("device_budget_gib", 16.0)) * 2**30
     it = make_iterator(None)
     try:
-        frames = DeviceFrames.from_loader(it, transform.tokenize)
+        frames = DeviceFrames.from_loader(it, transform.tokenize, budget)
     finally:
         it.close()
-    budget = float(config.data.get("device_budget_gib", 16.0)) * 2**30
     frames.check_budget(budget, jax.local_devices()[0])
     log(f"device-resident data: {frames.describe()}")
     return DeviceSource(frames, transform, int(config.seed), int(config.train.batch_size))

@@ -174,9 +174,19 @@ def test_refuses_other_sources_budget_and_unknown_fields(setup):
                                             train=dict(batch_size=8)))
     with pytest.raises(ValueError, match="source='memory'"):
         device_source(config, "rlds", lambda r: None, setup[2], log=lambda s: None)
-    with pytest.raises(ValueError, match="device_budget_gib=0.00"):
+    with pytest.raises(ValueError, match="device_budget_gib=0.00 after [0-9]+ frames"):
         device_source(config, "memory", lambda r: _loader(setup), setup[2], log=lambda s: None)
     it = _loader(setup)
+    frames = DeviceFrames.from_loader(it, setup[2].tokenize)
+
+    class SmallDevice:  # a device that says it holds 1 MB
+
+        def memory_stats(self):
+            return {"bytes_limit": 2**20}
+
+    frames.check_budget(2**40, None)
+    with pytest.raises(ValueError, match="over half of"):
+        frames.check_budget(2**40, SmallDevice())
     real = it.batch_of
     it.batch_of = lambda picks: dict(real(picks), note="a string")
     with pytest.raises(TypeError, match="'note'"):
