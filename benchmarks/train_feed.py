@@ -165,7 +165,8 @@ def main(argv=None):
     rec = dict(benchmark="train_feed", device=f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
                jax=jax.__version__, command=" ".join(["benchmarks/train_feed.py"] + sys.argv[1:]),
                date=datetime.datetime.now().isoformat(timespec="seconds"), frames=ds.num_steps,
-               episodes=ds.num_episodes, image_size=mcfg.image_size, rows=rows)
+               episodes=ds.num_episodes, image_size=mcfg.image_size, cpu_count=os.cpu_count(),
+               load_avg=os.getloadavg()[0], rows=rows)
     out = a.out or os.path.join(ROOT, "benchmarks", "results", f"train_feed_{a.platform}.json")
     os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
     tmp = f"{out}.tmp-{os.getpid()}"
