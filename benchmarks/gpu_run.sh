@@ -15,6 +15,9 @@
 #            N 4096 1024, 64 and 128 px                           -> $OUT/gpu_sim_profile.json (+ .log)
 #   recipe   benchmarks/gpu_recipe.py: collect on MJX, train `small` from memory, evaluate 600
 #            episodes on MJX in one program, train-step steps/s and bf16 fraction -> $OUT/recipe.json
+#   physics  benchmarks/gpu_sim_profile.py --stages physics: the physics variants alone (solver and
+#            line-search iterations, substeps, contact pairs), each timed at N=4096 and checked by
+#            the expert's success and MJX vs MuJoCo C (PHYSICS_S, 3x the stage's own budget)
 #   render   benchmarks/sim.py --stages render: the CPU renderer (new vs prev vs mjx.ray), one core
 #                                                                  -> $OUT/sim_render.json
 #   train    benchmarks/train_step.py: ours at small and 7b, PyTorch + peft at 7b, one process a row
@@ -26,8 +29,11 @@
 #            (was gpu_call_latency.sh 1)                           -> $OUT/latency.json
 #   pipeline benchmarks/gpu_sim_pipeline.py: collect, train small, sweep the six ensemblers, in one
 #            process (was gpu_call_sim.sh)                          -> $OUT/pipeline/
-# The persistent XLA cache lives in $OUT/xla_cache unless EVLA_JAX_CACHE says otherwise (a second
-# stage reuses the first's compiles; it comes back with $OUT only if small: delete it there if not).
+# The persistent XLA cache lives in the repo's .xla_cache (git-ignored) unless EVLA_JAX_CACHE says
+# otherwise: a second stage reuses the first's compiles, and it comes back as $OUT/xla_cache.tgz
+# (when under 28 MB: with the 34 MB of wheels, a carry holds 64 MiB) so that the next call can carry it (run's carry: [".wheels", ".xla_cache"],
+# after `mkdir -p .xla_cache && tar -xzf <files_at>/xla_cache.tgz -C .xla_cache` here). Its entries
+# are keyed by the program, the jax version and the card, so a changed program simply misses.
 set -u
 cd "$(dirname "$0")/.."
 export PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}  # evla_jax, configs, benchmarks of this checkout
@@ -35,7 +41,7 @@ OUT=${OUT:-/tmp/gpu_run_out}; mkdir -p "$OUT"
 QUICK=${QUICK:-0}
 if [ "$QUICK" = 1 ]; then
   export JAX_PLATFORMS=cpu; Q=--quick; P=cpu
-  PROFILE_S=${PROFILE_S:-170}; RECIPE_S=${RECIPE_S:-400}; RENDER_S=${RENDER_S:-170}
+  PROFILE_S=${PROFILE_S:-170}; RECIPE_S=${RECIPE_S:-400}; RENDER_S=${RENDER_S:-170}; PHYSICS_S=${PHYSICS_S:-170}
   TRAIN_S=${TRAIN_S:-240}; SIMBENCH_S=${SIMBENCH_S:-240}; EVAL_S=${EVAL_S:-240}; LATENCY_S=${LATENCY_S:-240}
   PIPELINE_S=${PIPELINE_S:-400}
   SIZE_A=debug; SIZE_B=debug; N=(--quick --stages compile mjx cpu); ENVS=(--num_envs 2); LVAR=fused; TORCH=; TS=2; TW=1; LI=3
@@ -43,12 +49,13 @@ else
   source benchmarks/gpu_setup.sh
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
   Q=; P=gpu
-  PROFILE_S=${PROFILE_S:-330}; RECIPE_S=${RECIPE_S:-540}; RENDER_S=${RENDER_S:-90}
+  PROFILE_S=${PROFILE_S:-330}; RECIPE_S=${RECIPE_S:-540}; RENDER_S=${RENDER_S:-90}; PHYSICS_S=${PHYSICS_S:-320}
   TRAIN_S=${TRAIN_S:-420}; SIMBENCH_S=${SIMBENCH_S:-120}; EVAL_S=${EVAL_S:-200}; LATENCY_S=${LATENCY_S:-345}
   PIPELINE_S=${PIPELINE_S:-540}
   SIZE_A=small; SIZE_B=7b; N=(--n 1 64 1024 4096 --steps 20 --stages compile mjx cpu); ENVS=(--num_envs 64 256 1024); LVAR=fused,int8,int4; TS=20; TW=3; LI=50
   TORCH=1
-  export EVLA_JAX_CACHE=${EVLA_JAX_CACHE:-$OUT/xla_cache}
+  export EVLA_JAX_CACHE=${EVLA_JAX_CACHE:-$PWD/.xla_cache}
+  mkdir -p "$EVLA_JAX_CACHE"; echo "xla cache $EVLA_JAX_CACHE: $(find "$EVLA_JAX_CACHE" -type f | wc -l) entries carried"
 fi
 export PYTHONUNBUFFERED=1
 FILTER='warp|FutureWarning|DeprecationWarning|warnings.warn|^\{'
@@ -65,6 +72,7 @@ for st in "$@"; do
   case $st in
     profile) lim=$PROFILE_S; cmd=(python benchmarks/gpu_sim_profile.py --platform $P $Q --out "$OUT/gpu_sim_profile.json");;
     recipe)  lim=$RECIPE_S;  cmd=(python benchmarks/gpu_recipe.py --platform $P $Q --out "$OUT/recipe.json" --work /tmp/evla_recipe);;
+    physics) lim=$PHYSICS_S; cmd=(python benchmarks/gpu_sim_profile.py --platform $P $Q --stages physics --budget_scale 3 --out "$OUT/gpu_sim_physics.json");;
     render)  lim=$RENDER_S;  cmd=(python benchmarks/sim.py --platform $P --stages render --sizes 64 128 --out "$OUT/sim_render.json");;
     train)   lim=$TRAIN_S;   export OUT QUICK SIZE_A SIZE_B TORCH TS TW
              cmd=(bash -c "set -u; $(declare -f train_rows); train_rows"); desc="train_rows (benchmarks/train_step.py, a process a row)";;
@@ -74,7 +82,7 @@ for st in "$@"; do
                                   --iters=$LI --time-budget=$((LATENCY_S - 45)) --out="$OUT/latency.json");;
     pipeline) lim=$PIPELINE_S; cmd=(python benchmarks/gpu_sim_pipeline.py --platform $P --out "$OUT/pipeline"
                                     --total_s $((PIPELINE_S - 15)));;
-    *) echo "unknown stage $st: use profile, recipe, render, train, simbench, eval, latency, pipeline"; continue;;
+    *) echo "unknown stage $st: use profile, recipe, physics, render, train, simbench, eval, latency, pipeline"; continue;;
   esac
   echo "== $st (limit ${lim}s, t=${SECONDS}s): ${desc:-${cmd[*]}}"; desc=
   timeout -k 10 "$lim" "${cmd[@]}" > "$OUT/$st.log" 2>&1
@@ -82,7 +90,9 @@ for st in "$@"; do
   grep -Ev "$FILTER" "$OUT/$st.log" | tail -22
   echo "== $st: rc=$rc (124 = its limit) in $((SECONDS - t0))s"
 done
-if [ "$QUICK" != 1 ] && [ -d "$OUT/xla_cache" ]; then
-  echo "xla_cache: $(du -sh "$OUT/xla_cache" | cut -f1) (rm -rf \$OUT/xla_cache if it is too big to come back)"
+if [ "$QUICK" != 1 ] && [ -d "$EVLA_JAX_CACHE" ]; then
+  size=$(du -sm "$EVLA_JAX_CACHE" | cut -f1)
+  if [ "$size" -le 28 ]; then tar -czf "$OUT/xla_cache.tgz" -C "$EVLA_JAX_CACHE" .; fi
+  echo "xla_cache: ${size} MB ($([ "$size" -le 28 ] && echo "returned as \$OUT/xla_cache.tgz" || echo "too big to return"))"
 fi
 echo "== total ${SECONDS}s"
