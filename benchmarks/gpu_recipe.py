@@ -74,7 +74,7 @@ def main(argv=None):
     import jax
     import numpy as np
 
-    from gpu_sim_pipeline import BudgetStop, log, write_json
+    from benchmarks.budget import BudgetStop, log, write_json
     from evla_jax import jax_cache
 
     platform = a.platform or ("gpu" if jax.default_backend() == "gpu" else "cpu")

@@ -27,8 +27,6 @@
 #                                                                  -> $OUT/eval_gpu.json
 #   latency  benchmarks/policy_latency.py: the 7B policy call in the serving layouts at batch 1
 #            (was gpu_call_latency.sh 1)                           -> $OUT/latency.json
-#   pipeline benchmarks/gpu_sim_pipeline.py: collect, train small, sweep the six ensemblers, in one
-#            process (was gpu_call_sim.sh)                          -> $OUT/pipeline/
 # The persistent XLA cache lives in the repo's .xla_cache (git-ignored) unless EVLA_JAX_CACHE says
 # otherwise: a second stage reuses the first's compiles, and it comes back as $OUT/xla_cache.tgz
 # (when under 28 MB: with the 34 MB of wheels, a carry holds 64 MiB) so that the next call can carry it (run's carry: [".wheels", ".xla_cache"],
@@ -43,7 +41,6 @@ if [ "$QUICK" = 1 ]; then
   export JAX_PLATFORMS=cpu; Q=--quick; P=cpu
   PROFILE_S=${PROFILE_S:-170}; RECIPE_S=${RECIPE_S:-400}; RENDER_S=${RENDER_S:-170}; PHYSICS_S=${PHYSICS_S:-170}
   TRAIN_S=${TRAIN_S:-240}; SIMBENCH_S=${SIMBENCH_S:-240}; EVAL_S=${EVAL_S:-240}; LATENCY_S=${LATENCY_S:-240}
-  PIPELINE_S=${PIPELINE_S:-400}
   SIZE_A=debug; SIZE_B=debug; N=(--quick --stages compile mjx cpu); ENVS=(--num_envs 2); LVAR=fused; TORCH=; TS=2; TW=1; LI=3
 else
   source benchmarks/gpu_setup.sh
@@ -51,7 +48,6 @@ else
   Q=; P=gpu
   PROFILE_S=${PROFILE_S:-330}; RECIPE_S=${RECIPE_S:-540}; RENDER_S=${RENDER_S:-90}; PHYSICS_S=${PHYSICS_S:-320}
   TRAIN_S=${TRAIN_S:-420}; SIMBENCH_S=${SIMBENCH_S:-120}; EVAL_S=${EVAL_S:-200}; LATENCY_S=${LATENCY_S:-345}
-  PIPELINE_S=${PIPELINE_S:-540}
   SIZE_A=small; SIZE_B=7b; N=(--n 1 64 1024 4096 --steps 20 --stages compile mjx cpu); ENVS=(--num_envs 64 256 1024); LVAR=fused,int8,int4; TS=20; TW=3; LI=50
   TORCH=1
   export EVLA_JAX_CACHE=${EVLA_JAX_CACHE:-$PWD/.xla_cache}
@@ -80,9 +76,7 @@ for st in "$@"; do
     eval)    lim=$EVAL_S;    cmd=(python benchmarks/eval.py --platform $P "${ENVS[@]}" --ensemblers adahorizon --out "$OUT/eval_gpu.json");;
     latency) lim=$LATENCY_S; cmd=(env XLA_PYTHON_CLIENT_MEM_FRACTION=0.9 python benchmarks/policy_latency.py --size=$SIZE_B --variants=$LVAR --batches=1
                                   --iters=$LI --time-budget=$((LATENCY_S - 45)) --out="$OUT/latency.json");;
-    pipeline) lim=$PIPELINE_S; cmd=(python benchmarks/gpu_sim_pipeline.py --platform $P --out "$OUT/pipeline"
-                                    --total_s $((PIPELINE_S - 15)));;
-    *) echo "unknown stage $st: use profile, recipe, physics, render, train, simbench, eval, latency, pipeline"; continue;;
+    *) echo "unknown stage $st: use profile, recipe, physics, render, train, simbench, eval, latency"; continue;;
   esac
   echo "== $st (limit ${lim}s, t=${SECONDS}s): ${desc:-${cmd[*]}}"; desc=
   timeout -k 10 "$lim" "${cmd[@]}" > "$OUT/$st.log" 2>&1

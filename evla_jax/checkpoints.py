@@ -283,7 +283,8 @@ def _leaf_sharding(sharding):
                     f"a jax.sharding.Sharding, or a function (path, ShapeDtypeStruct) -> Sharding")
 
 
-def _path_key(path) -> tuple[str, ...]:
+def path_key(path) -> tuple[str, ...]:
+    """A pytree key path as its names, e.g. ('language_model', 'embed_tokens', 'value')."""
     out = []
     for k in path:
         for attr in ("key", "name", "idx"):
@@ -313,7 +314,7 @@ def _check_against_saved(item: dict, state_dir: str) -> None:
     have = _saved_weight_paths(state_dir)
     if have is None:
         return
-    want = {_path_key(p) for p, _ in jax.tree_util.tree_flatten_with_path(item)[0]}
+    want = {path_key(p) for p, _ in jax.tree_util.tree_flatten_with_path(item)[0]}
     missing, extra = sorted(want - have), sorted(have - want)
     if missing or extra:
         fmt = lambda ks: ", ".join("/".join(k) for k in ks[:4]) + (" ..." if len(ks) > 4 else "")  # noqa: E731
@@ -354,7 +355,7 @@ def restore_policy(directory: str, step: int | None = None, *, sharding=None):
         graphdef3, trainable, frozen = nnx.split(abstract_model, trainable_filter(mcfg), ...)
         item = {"trainable": trainable, "frozen": frozen}
         item = jax.tree_util.tree_map_with_path(
-            lambda p, x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=leaf_sharding(_path_key(p)[1:], x)),
+            lambda p, x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=leaf_sharding(path_key(p)[1:], x)),
             item)
         state_dir = os.path.join(ckpt.directory, str(step), "state")
         if os.path.isdir(state_dir):
@@ -376,7 +377,7 @@ def restore_policy(directory: str, step: int | None = None, *, sharding=None):
     unfilled = [p for p, x in jax.tree_util.tree_flatten_with_path(restored)[0] if not isinstance(x, jax.Array)]
     if unfilled:
         raise CheckpointError(f"checkpoint step {step} in {ckpt.directory} lacks "
-                              f"{'/'.join(_path_key(unfilled[0]))} (and {len(unfilled) - 1} more)")
+                              f"{'/'.join(path_key(unfilled[0]))} (and {len(unfilled) - 1} more)")
     graphdef, params = nnx.split(nnx.merge(graphdef3, restored["trainable"], restored["frozen"]))
     meta = dict(meta, step=int(step), directory=ckpt.directory)
     return mcfg, graphdef, params, meta

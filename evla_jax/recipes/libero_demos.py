@@ -237,11 +237,7 @@ def generate(suite: str, out: str, episodes_per_task: int = 50, tasks=None, reso
             todo = [(t, j) for t, j in todo if j]
             if not todo:
                 break
-            if workers <= 1:
-                for t, j in todo:
-                    _run_task(cfg, t, j, take)
-            else:
-                _run_parallel(cfg, todo, workers, take)
+            _run_all(cfg, todo, workers, take)
     finally:
         bar.close()
     per_task = {names[t]: len(work.finished(t)) for t in tasks}
@@ -295,11 +291,7 @@ def measure(suite: str, init_states: int = 5, tasks=None, seed: int = 0, workers
 
     todo = [(t, [(i, 0) for i in range(init_states)]) for t in tasks]
     try:
-        if workers <= 1:
-            for t, j in todo:
-                _run_task(cfg, t, j, take)
-        else:
-            _run_parallel(cfg, todo, workers, take)
+        _run_all(cfg, todo, workers, take)
     finally:
         bar.close()
     for p in per.values():
@@ -307,6 +299,15 @@ def measure(suite: str, init_states: int = 5, tasks=None, seed: int = 0, workers
         p["mean_length"] = float(np.mean(p.pop("lengths"))) if p["success"] else None
     return {"suite": suite, "init_states": init_states, "max_steps": cfg["max_steps"], "per_task": per,
             "mean": float(np.mean([p["rate"] for p in per.values()]))}
+
+
+def _run_all(cfg, todo, workers: int, take) -> None:
+    """Run every (task, jobs) of `todo`: in this process with one worker, else in `workers` processes."""
+    if workers <= 1:
+        for t, j in todo:
+            _run_task(cfg, t, j, take)
+    else:
+        _run_parallel(cfg, todo, workers, take)
 
 
 def _run_parallel(cfg, todo, workers: int, take) -> None:

@@ -7,7 +7,7 @@ metric reads that never stall the step.
                                   Ctrl-C again: exit 130 at once; Orbax writes every checkpoint into
                                   a temporary folder renamed when complete, so the last complete one
                                   stays. SIGTERM only sets `stop.stop` (save, then return normally:
-                                  schedulers and benchmarks/gpu_sim_pipeline.py's budget rely on it).
+                                  schedulers and benchmarks/budget.py's BudgetStop rely on it).
   first_call(fn, args, stop)      the first call of a jitted function (trace + XLA compile, up to a
                                   minute) in a worker thread, so that Ctrl-C is answered meanwhile
   InFlight(on_done)               dispatched steps; one is reported done (bar, logged metrics) once

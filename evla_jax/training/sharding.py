@@ -43,15 +43,10 @@ def make_mesh(data: int = -1, fsdp: int = 1, devices=None) -> Mesh:
 
 
 def path_str(path) -> str:
-    parts = []
-    for k in path:
-        for attr in ("key", "name", "idx"):
-            if hasattr(k, attr):
-                parts.append(str(getattr(k, attr)))
-                break
-        else:
-            parts.append(str(k))
-    return "/".join(parts)
+    """A pytree key path as "a/b/c" (checkpoints.path_key's names)."""
+    from evla_jax.checkpoints import path_key
+
+    return "/".join(path_key(path))
 
 
 def _auto_spec(shape, fsdp_size: int, min_size: int = MIN_FSDP_SIZE) -> P:
