@@ -21,12 +21,13 @@ from flax import nnx
 # ---------------------------------------------------------------- results records
 def record_header(script: str, argv=None, machine: str = "CPU only") -> dict:
     """date (UTC), the command that ran `script` (benchmarks/<script>, or a path from the
-    repository root such as experiments/image/image_probe.py) with `argv` (default sys.argv[1:])
-    and the machine (processor, cores, `machine`)."""
+    repository root such as experiments/image/image_probe.py) with `argv` (default sys.argv[1:]),
+    the card (JAX's first device) and the machine (processor, cores, `machine`)."""
     args = argv if argv is not None else sys.argv[1:]
     path = script if "/" in script else f"benchmarks/{script}"
+    dev = jax.devices()[0]  # called once the benchmark has run: the backend is up already
     return {"date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-            "command": f"python {path} " + " ".join(args),
+            "command": f"python {path} " + " ".join(args), "card": getattr(dev, "device_kind", dev.platform),
             "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores ({machine})"}
 
 
