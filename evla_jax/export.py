@@ -64,6 +64,7 @@ import numpy as np
 from evla_jax import atomic, serving
 from evla_jax.actions import tokenizer as tok_lib
 from evla_jax.export_runtime import sha256_file
+from evla_jax.trained_policy import select_statistics
 
 FORMAT_VERSION = 1
 STEP_FILE = "policy_step.jaxexport"
@@ -76,24 +77,6 @@ PLATFORMS = ("cpu", "cuda")
 
 
 # ----------------------------------------------------------------------------- statistics
-
-
-def select_statistics(statistics: Mapping, dataset: Optional[str] = None,
-                      config: Optional[Mapping] = None) -> tuple[str, dict]:
-    """(name, entry) of one dataset in OpenVLA's dataset_statistics layout {name: {"action": ...}},
-    chosen by trained_policy.choose_dataset (given; else the run config's first; else the only one)."""
-    from evla_jax.trained_policy import choose_dataset
-
-    if not isinstance(statistics, Mapping) or not statistics:
-        raise ValueError("dataset statistics are empty: the checkpoint must hold the statistics its "
-                         "actions were normalized with (dataset_statistics.json)")
-    if "action" in statistics:  # a bare entry
-        return dataset or "dataset", dict(statistics)
-    dataset = choose_dataset(statistics, dataset, config)
-    entry = statistics[dataset]
-    if "action" not in entry or not {"q01", "q99"} <= set(entry["action"]):
-        raise KeyError(f"statistics of {dataset!r} lack action q01/q99 (OpenVLA's BOUNDS_Q99 layout)")
-    return dataset, dict(entry)
 
 
 def _stat_arrays(entry: dict, key: str, dim: int, default_mask) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -51,6 +51,23 @@ def choose_dataset(table: Mapping, dataset: str | None = None, config: Mapping |
                      f"first: pass --dataset=NAME (OpenVLA's unnorm_key) to choose the one to unnormalize with")
 
 
+def select_statistics(statistics: Mapping, dataset: str | None = None,
+                      config: Mapping | None = None) -> tuple[str, dict]:
+    """(name, entry) of one dataset in OpenVLA's dataset_statistics layout {name: {"action": ...}},
+    chosen by choose_dataset (given; else the run config's first; else the only one); a bare
+    entry (one dataset's statistics) is taken as it is."""
+    if not isinstance(statistics, Mapping) or not statistics:
+        raise ValueError("dataset statistics are empty: the checkpoint must hold the statistics its "
+                         "actions were normalized with (dataset_statistics.json)")
+    if "action" in statistics:  # a bare entry
+        return dataset or "dataset", dict(statistics)
+    dataset = choose_dataset(statistics, dataset, config)
+    entry = statistics[dataset]
+    if "action" not in entry or not {"q01", "q99"} <= set(entry["action"]):
+        raise KeyError(f"statistics of {dataset!r} lack action q01/q99 (OpenVLA's BOUNDS_Q99 layout)")
+    return dataset, dict(entry)
+
+
 def action_mode_of(dataset: str, action_mode: str | None = None) -> str:
     """`action_mode` if given, else the registered DatasetSpec's ("delta" | "absolute")."""
     if action_mode is None:
