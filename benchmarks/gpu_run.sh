@@ -10,7 +10,7 @@
 #   profile  benchmarks/gpu_sim_profile.py: the control step by stage (render, IK, success, control,
 #            physics variants checked by expert success + MJX vs MuJoCo C, the one rollout program),
 #            N 4096 1024, 64 and 128 px                           -> $OUT/gpu_sim_profile.json (+ .log)
-#   recipe   benchmarks/gpu_recipe.py: collect on MJX, train `small` from memory, evaluate 600
+#   recipe   benchmarks/gpu_recipe.py (extra arguments in RECIPE_ARGS): collect on MJX, train `small` from device-resident memory, evaluate 600
 #            episodes on MJX in one program, train-step steps/s and bf16 fraction -> $OUT/recipe.json
 #   physics  benchmarks/gpu_sim_profile.py --stages physics: the physics variants alone (solver and
 #            line-search iterations, substeps, contact pairs), each timed at N=4096 and checked by
@@ -44,7 +44,7 @@ for st in "$@"; do
   t0=$SECONDS
   case $st in
     profile) lim=$PROFILE_S; cmd=(python benchmarks/gpu_sim_profile.py --platform $P $Q --out "$OUT/gpu_sim_profile.json");;
-    recipe)  lim=$RECIPE_S;  cmd=(python benchmarks/gpu_recipe.py --platform $P $Q --out "$OUT/recipe.json" --work /tmp/evla_recipe);;
+    recipe)  lim=$RECIPE_S;  cmd=(python benchmarks/gpu_recipe.py --platform $P $Q --out "$OUT/recipe.json" --work /tmp/evla_recipe ${RECIPE_ARGS:-});;
     physics) lim=$PHYSICS_S; cmd=(python benchmarks/gpu_sim_profile.py --platform $P $Q --stages physics --budget_scale 3 --out "$OUT/gpu_sim_physics.json");;
     render)  lim=$RENDER_S;  cmd=(python benchmarks/sim.py --platform $P --stages render --sizes 64 128 --out "$OUT/sim_render.json");;
     *) echo "unknown stage $st: use profile, recipe, physics, render"; continue;;
