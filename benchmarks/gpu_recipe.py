@@ -2,11 +2,13 @@
 
   collect  the scripted expert on MJX (sim.collect.collect_mjx: batches of --collect_envs envs
            mixing every task of the suite, ONE compiled program) into memory
-  train    configs/sim.py:<variant> on those episodes (data.source=memory; the trainer's loader:
-           see the note in the report on device-resident batches), stopped by --train_s
-  eval     >= --eval_episodes episodes on MJX through the ONE rollout program
-           (evaluation.rollout.run_batch_mjx): one batch mixing every task (task ids per env),
-           episode keys as the evaluator's (rollout.episode_keys)
+  train    configs/sim.py:<variant> on those episodes (data.source=memory, data.device_resident:
+           every frame on the device once, each batch drawn inside the train step, data/device.py),
+           stopped by --train_s
+  eval     --eval_suites (suite:episodes per task) on MJX through the ONE rollout program
+           (evaluation.rollout.run_batch_mjx), in equal batches of --eval_batch envs mixing tasks
+           and suites (task specs per env), on the evaluation seeds (config.eval.seed; --eval_stream
+           val: the validation seeds), episode keys as the evaluator's (rollout.episode_keys)
   flops    the train step's steps/s (median after warm-up), its matmul FLOPs
            (benchmarks/train_step.forward_flops, 3F per step) and the fraction of the bf16 peak
 
