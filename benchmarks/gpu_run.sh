@@ -41,7 +41,7 @@ if [ "$QUICK" = 1 ]; then
   export JAX_PLATFORMS=cpu; Q=--quick; P=cpu
   PROFILE_S=${PROFILE_S:-170}; RECIPE_S=${RECIPE_S:-400}; RENDER_S=${RENDER_S:-170}; PHYSICS_S=${PHYSICS_S:-170}
   TRAIN_S=${TRAIN_S:-240}; SIMBENCH_S=${SIMBENCH_S:-240}; EVAL_S=${EVAL_S:-240}; LATENCY_S=${LATENCY_S:-240}
-  SIZE_A=debug; SIZE_B=debug; N=(--quick --stages compile mjx cpu); ENVS=(--num_envs 2); LVAR=fused; TORCH=; TS=2; TW=1; LI=3
+  SIZE_A=debug; SIZE_B=debug; N=(--quick --stages mjx cpu); ENVS=(--num_envs 2); LVAR=fused; TORCH=; TS=2; TW=1; LI=3
 else
   source benchmarks/gpu_setup.sh
   export XLA_PYTHON_CLIENT_PREALLOCATE=false
