@@ -16,6 +16,8 @@ Batch (B = batch_size // host_count on each host):
                the last action was repeated past the episode's end
   waypoint     "B 3" float32: where the gripper next changes, relative to now (proprio units;
                trajectory.waypoint_targets), the auxiliary target of loss.waypoint_weight
+  object_pos   "B 6" float32, only when every drawn episode recorded it (the simulator's object
+               and its target, m, base frame): the target of loss.object_weight, training only
   instruction  list of B str; dataset_index, episode_id, step: "B" int32
 
 Order: trajectory transforms per episode (gripper, proprio, chunks; trajectory.py), a deterministic
@@ -180,6 +182,8 @@ class DataIterator:
         }
         if self.wrist:
             batch["wrist_image"] = self._decode(picks, wrist=True)
+        if all(ep.object_pos is not None for _, ep, _ in picks):  # training only (loss.object_weight)
+            batch["object_pos"] = np.stack([ep.object_pos[t] for _, ep, t in picks])
         return batch
 
     def _produce(self) -> None:

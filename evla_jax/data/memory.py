@@ -74,11 +74,15 @@ class MemoryDataset:
         raw["steps/observation/joint_state"] = e["joint_state"]
         if self.wrist:
             raw["steps/observation/wrist_image"] = e["wrist_image"]
+        if "object_pos" in e:  # optional (the simulator's training-only target); hashed below
+            raw["steps/observation/object_pos"] = e["object_pos"]
         raw["steps/language_instruction"] = [text] * t_len  # one per step, as RLDS stores it
         h = self._hash
         h.update(np.int64(t_len).tobytes() + text + b"\0")
         for key in ("action", "state", "joint_state", "reward", "discount"):
             h.update(np.ascontiguousarray(e[key]).tobytes())
+        if "object_pos" in e:  # only then: datasets without it keep their hash
+            h.update(b"object_pos" + np.ascontiguousarray(e["object_pos"]).tobytes())
         for key in ("is_first", "is_last", "is_terminal"):
             h.update(np.packbits(e[key]).tobytes())
         for key in ("image", "wrist_image") if self.wrist else ("image",):

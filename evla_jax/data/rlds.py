@@ -183,6 +183,9 @@ class RLDSDataset:
             kind = "bytes" if d == tf.string else ("float" if d.is_floating else "int")
             shape = tuple(info.shape)
             layout[key] = (kind, shape[1:])
+        okey = "steps/observation/object_pos"  # optional: the simulator's training-only target
+        if okey in flat:
+            layout[okey] = ("float", tuple(flat[okey].shape)[1:])
         akey = f"steps/{self.spec.action_key}"
         if layout[akey][0] != "float" or layout[akey][1] != (self.spec.action_dim,):
             raise ValueError(

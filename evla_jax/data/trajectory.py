@@ -92,6 +92,9 @@ class Episode:
     wrist_images: Optional[List]
     episode_id: int
     waypoints: Optional[np.ndarray] = None  # "T 3" float32 (waypoint_targets)
+    # "T 6" float32: the simulator's manipulated object and its target (m, base frame) at each
+    # frame, when the dataset recorded them (steps/observation/object_pos); training only
+    object_pos: Optional[np.ndarray] = None
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])
@@ -130,4 +133,14 @@ def standardize(spec: DatasetSpec, raw: dict, chunk: int, episode_id: int, wrist
         wrist_images=None if wrist_images is None else list(wrist_images),
         episode_id=episode_id,
         waypoints=waypoint_targets(actions, proprio),
+        object_pos=_object_pos(raw, t_len, spec.name, episode_id),
     )
+
+
+def _object_pos(raw: dict, t_len: int, name: str, episode_id: int) -> Optional[np.ndarray]:
+    """steps/observation/object_pos as "T 6" float32, None when the dataset has none."""
+    x = raw.get("steps/observation/object_pos")
+    if x is None:
+        return None
+    x = np.asarray(x, np.float32).reshape(t_len, -1)
+    return x

@@ -8,6 +8,9 @@ LIBERO's ("modified LIBERO RLDS", what OpenVLA-OFT trains on):
   steps/observation/state        "T 8" float32   (EEF xyz, EEF axis-angle/Euler, 2 gripper dims)
   steps/observation/joint_state  "T J" float32   (J = joint_dim, 7 as LIBERO; a 6-joint arm's
                                                   joint_state is zero-padded to 7 unless joint_dim=6)
+  steps/observation/object_pos   "T 6" float32, only when object_pos=True: the simulator's
+                                 manipulated object and its target (m, the arm's base frame;
+                                 sim/object_state.py), a training-only auxiliary target
   steps/action "T 7" float32, steps/reward, steps/discount "T" float32,
   steps/is_first, is_last, is_terminal "T" bool, steps/language_instruction text,
   episode_metadata/file_path text
@@ -30,7 +33,11 @@ from evla_jax import atomic
 from evla_jax.data._tf import tfds as _tfds
 
 
-def libero_features(image_size: int, wrist: bool, joint_dim: int = 7, encoding: str = "jpeg"):
+OBJECT_POS_DIM = 6  # sim/object_state.DIMS (data/ knows nothing of sim/)
+
+
+def libero_features(image_size: int, wrist: bool, joint_dim: int = 7, encoding: str = "jpeg",
+                    object_pos: bool = False):
     """tfds FeaturesDict of LIBERO's RLDS layout (image_size x image_size images)."""
     tfds = _tfds()
     img = dict(shape=(image_size, image_size, 3), dtype=np.uint8, encoding_format=encoding)
@@ -43,6 +50,10 @@ def libero_features(image_size: int, wrist: bool, joint_dim: int = 7, encoding: 
     obs["joint_state"] = tfds.features.Tensor(
         shape=(joint_dim,), dtype=np.float32, doc="Robot joint angles."
     )
+    if object_pos:
+        obs["object_pos"] = tfds.features.Tensor(
+            shape=(OBJECT_POS_DIM,), dtype=np.float32,
+            doc="Simulator state (training only): manipulated object xyz, its target xyz, base frame (m).")
     scalar = tfds.features.Scalar
     steps = {
         "observation": tfds.features.FeaturesDict(obs),
@@ -126,6 +137,10 @@ def check_episode(steps: dict, image_size: int, wrist: bool, joint_dim: int = 7,
     if not isinstance(instr, str):
         raise TypeError(f"language_instruction must be one str per episode, got {type(instr)}")
     out["language_instruction"] = instr
+    if steps.get("object_pos") is not None:  # optional: the simulator's training-only target
+        out["object_pos"] = arr("object_pos", (t_len, OBJECT_POS_DIM), np.float32)
+        if not np.all(np.isfinite(out["object_pos"])):
+            raise ValueError(f"object_pos holds NaN or inf values (episode {index})")
     for key in ("state", "action", "joint_state"):
         if not np.all(np.isfinite(out[key])):
             raise ValueError(f"{key} holds NaN or inf values (episode {index})")
@@ -148,7 +163,8 @@ class EpisodeWriter:
     """Streams episodes into data_dir/name/version; finalized atomically on close()/__exit__.
 
     EpisodeWriter(data_dir, name, image_size, wrist=False, version="1.0.0", *, joint_dim=7,
-                  episodes_per_shard=32, encoding="jpeg", overwrite=False)
+                  episodes_per_shard=32, encoding="jpeg", overwrite=False, object_pos=False)
+    object_pos: store every episode's object_pos (then required of each episode).
     """
 
     def __init__(
@@ -164,6 +180,7 @@ class EpisodeWriter:
         encoding: str = "jpeg",
         overwrite: bool = False,
         description: str = "",
+        object_pos: bool = False,
     ):
         if not name or "/" in name or name.startswith("."):
             raise ValueError(f"dataset name {name!r} must be a plain folder name")
@@ -174,7 +191,7 @@ class EpisodeWriter:
         self.data_dir = os.path.abspath(data_dir)
         self.name, self.version = name, str(version)
         self.image_size, self.wrist, self.joint_dim = int(image_size), bool(wrist), joint_dim
-        self.overwrite = overwrite
+        self.overwrite, self.object_pos = overwrite, bool(object_pos)
         self.final_path = os.path.join(self.data_dir, name, self.version)
         if os.path.exists(self.final_path) and not overwrite:
             raise FileExistsError(
@@ -195,7 +212,7 @@ class EpisodeWriter:
                 name=name, version=self.version, data_dir=self._tmp_path, module_name=""
             ),
             description=description or f"{name}: RLDS episodes in LIBERO's layout (evla_jax)",
-            features=libero_features(self.image_size, self.wrist, joint_dim, encoding),
+            features=libero_features(self.image_size, self.wrist, joint_dim, encoding, self.object_pos),
         )
         self._writer = tfds.core.SequentialWriter(
             ds_info=info, max_examples_per_shard=int(episodes_per_shard)
@@ -214,8 +231,12 @@ class EpisodeWriter:
     def add_episode(self, steps: dict, file_path: Optional[str] = None) -> None:
         """Append one episode (arrays over its T steps); see the module docstring for the keys."""
         e = self._check(steps)
+        if self.object_pos and "object_pos" not in e:
+            raise KeyError("this writer stores object_pos (object_pos=True) but the episode has none: "
+                           "collect with record_object=True, or make the writer with object_pos=False")
         t_len = e["action"].shape[0]
         obs_keys = ["image", "wrist_image"] if self.wrist else ["image"]
+        obs_keys += ["object_pos"] if self.object_pos else []
         step_list = []
         for t in range(t_len):
             obs = {k: e[k][t] for k in obs_keys}

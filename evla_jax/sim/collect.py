@@ -55,7 +55,7 @@ def batch_key(seed: int, task_index: int, batch: int):
 
 
 def run_batch(env: cpu_env.CpuEnv, key, action_mode: str = "delta", record: bool = True,
-              exec_noise: float = 0.0):
+              exec_noise: float = 0.0, record_object: bool = False):
     """Run one batch of expert episodes; returns (success [N], episodes: list of step dicts or None).
 
     exec_noise: 0 executes the expert's actions as recorded. s > 0 (metres) perturbs what is
@@ -63,7 +63,10 @@ def run_batch(env: cpu_env.CpuEnv, key, action_mode: str = "delta", record: bool
     (NOISY_PHASES), N(0, s^2) is added to the x and y move, so the arm drifts off the expert's path
     and the expert's next actions, recorded as the labels, bring it back (DART-style recovery data:
     states beside the object, labelled with the move toward it). The noise has its own key
-    (fold_in(key, 1)): the layouts and the expert's parameters are those of exec_noise=0."""
+    (fold_in(key, 1)): the layouts and the expert's parameters are those of exec_noise=0.
+    record_object: also record `object_pos` [T, 6] (sim/object_state.py: the manipulated object's
+    position and its target, base frame) of the state each recorded image shows; training only, it
+    draws no random numbers, so the episodes are those of record_object=False."""
     if exec_noise < 0:
         raise ValueError(f"exec_noise={exec_noise}: use 0 (execute the expert's actions) or a std in metres")
     k_reset, k_exp = jax.random.split(key)
@@ -72,7 +75,7 @@ def run_batch(env: cpu_env.CpuEnv, key, action_mode: str = "delta", record: bool
     n, task = env.n, env.task
     obs = env.reset(jax.random.split(k_reset, n))
     env.expert_init(jax.random.split(k_exp, n))
-    buf = {k: [] for k in ("image", "wrist_image", "state", "joint_state", "action")}
+    buf = {k: [] for k in ("image", "wrist_image", "state", "joint_state", "action", "object_pos")}
     alive = np.ones(n, bool)
     length = np.zeros(n, int)
     for _ in range(task.max_steps):
@@ -89,6 +92,8 @@ def run_batch(env: cpu_env.CpuEnv, key, action_mode: str = "delta", record: bool
                 buf["image"].append(obs["image"])
             if "wrist_image" in obs:
                 buf["wrist_image"].append(obs["wrist_image"])
+            if record_object:  # the state `obs` (and its image) was observed in: no step since
+                buf["object_pos"].append(env.object_position())
         length += alive
         if rng is not None:
             on = np.isin(phase, NOISY_PHASES) & (rng.random(n) < EXEC_NOISE_P)
@@ -159,7 +164,7 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
             num_envs: int = 16, action_mode: str = "delta", seed: int = 0, order: str = "task",
             budget_s: float | None = None, nthread: int | None = None, progress: bool = True,
             parallel_compile: bool = False, log=None, pad_batches: bool = False,
-            start_jitter: float = 0.0, exec_noise: float = 0.0) -> dict:
+            start_jitter: float = 0.0, exec_noise: float = 0.0, record_object: bool = False) -> dict:
     """Run the scripted expert for `episodes` episodes of each task, in batches of num_envs, and
     hand every successful episode to `sink.add_episode(steps)` (an EpisodeWriter, a
     data.memory.MemoryDataset; None: a dry run, nothing rendered).
@@ -176,6 +181,7 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
     cpu_env.START_JITTER_RAD per joint (the gripper up to ~6 cm sideways at 1), so the arm's pose
     at a step does not give away where the expert is heading (docs/learning.md 2.5).
     exec_noise: the std (m) of the perturbation of the executed x/y moves (run_batch); 0: none.
+    record_object: each episode also holds `object_pos` [T, 6] (run_batch; training only).
     Returns {"tasks": {name: {"success", "episodes", "rate"}}, "rounds" (batches every task had),
     "seconds", "compile_s" (of precompile), "steps" (of the episodes given to the sink)}.
     """
@@ -219,7 +225,8 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
                 envs[ti] = cpu_env.CpuEnv(task, n, image_size=image_size, wrist=wrist, render=sink is not None,
                                           absolute=False, nthread=nthread, start_jitter=start_jitter)
             key = batch_key(seed, ti, b)
-            succ, eps = run_batch(envs[ti], key, action_mode, record=sink is not None, exec_noise=exec_noise)
+            succ, eps = run_batch(envs[ti], key, action_mode, record=sink is not None, exec_noise=exec_noise,
+                                  record_object=record_object)
             take = min(n, episodes - tried[ti])
             ok[ti] += int(succ[:take].sum())
             tried[ti] += take
@@ -249,13 +256,14 @@ def collect(tasks, episodes: int, sink=None, *, image_size: int = 224, wrist: bo
 MJX_STEPS = 130  # the longest episode of any task (evaluation.rollout.MAX_STEPS): one program for all
 
 
-def _mjx_collector(cfg, steps: int):
+def _mjx_collector(cfg, steps: int, record_object: bool = False):
     """ONE jitted expert rollout for every task and mix of tasks at (N, cfg): the TaskSpec [N] is an
     argument. Returns device arrays over `steps`: image [T,N,H,W,3] (cfg.render), state / joint_state,
-    stored action (delta, LIBERO gripper), alive [T,N] (the step is part of its episode), success [N]."""
-    from evla_jax.sim import env as mjx_env
+    stored action (delta, LIBERO gripper), alive [T,N] (the step is part of its episode), success [N];
+    object_pos [T,N,6] with record_object (sim/object_state.py, the state the image shows)."""
+    from evla_jax.sim import env as mjx_env, object_state
 
-    key = (cfg, int(steps))
+    key = (cfg, int(steps), bool(record_object))
     if key not in _MJX_COLLECTORS:
         def _collect_program(k_reset, k_exp, spec):
             state, obs = mjx_env.reset(k_reset, spec, cfg)
@@ -269,6 +277,9 @@ def _mjx_collector(cfg, steps: int):
                 rec = {"state": obs["proprio"], "joint_state": obs["joint_state"], "action": stored, "alive": alive}
                 if cfg.render:
                     rec["image"] = obs["image"]
+                if record_object:
+                    rec["object_pos"] = jax.vmap(object_state.object_position)(state.task, state.layout,
+                                                                               state.data.qpos)
                 state, obs, _, _ = mjx_env.step(state, a, None, cfg)
                 return (state, es, obs), rec
 
@@ -282,7 +293,8 @@ def _mjx_collector(cfg, steps: int):
 _MJX_COLLECTORS: dict = {}
 
 
-def run_batch_mjx(tasks, key, image_size: int = 64, render: bool = True, device_arrays: bool = False):
+def run_batch_mjx(tasks, key, image_size: int = 64, render: bool = True, device_arrays: bool = False,
+                  record_object: bool = False):
     """One batch of expert episodes on MJX, env i running tasks[i] (a batch may mix tasks and
     suites: one compiled program). Returns (success [N] numpy, record): the record's arrays are
     over [T, N] (T = MJX_STEPS), `alive` marks each episode's steps; device arrays when
@@ -296,7 +308,7 @@ def run_batch_mjx(tasks, key, image_size: int = 64, render: bool = True, device_
     steps = max(MJX_STEPS, max(t.max_steps for t in tasks))
     cfg = mjx_env.EnvConfig(image_size=image_size, render=render)
     k_reset, k_exp = jax.random.split(key)
-    rec, succ = _mjx_collector(cfg, steps)(jax.random.split(k_reset, n), jax.random.split(k_exp, n), spec)
+    rec, succ = _mjx_collector(cfg, steps, record_object)(jax.random.split(k_reset, n), jax.random.split(k_exp, n), spec)
     if device_arrays:
         return np.asarray(succ), rec
     return np.asarray(succ), jax.device_get(rec)
@@ -319,11 +331,12 @@ def episodes_of(tasks, success, rec) -> list:
 
 
 def collect_mjx(tasks, episodes: int, sink=None, *, image_size: int = 64, num_envs: int = 1024, seed: int = 0,
-                budget_s: float | None = None, log=None) -> dict:
+                budget_s: float | None = None, log=None, record_object: bool = False) -> dict:
     """collect() on MJX (accelerators): batches of num_envs envs cycling over `tasks` (every batch
     mixes them; one compiled program), until every task had `episodes` attempts or the budget is
     spent (checked between batches; the first always runs). Successful episodes go to
-    sink.add_episode. Batch b runs on key fold_in(key(seed), b). Returns collect()'s report."""
+    sink.add_episode. Batch b runs on key fold_in(key(seed), b); record_object as collect(). Returns
+    collect()'s report."""
     if episodes < 1 or num_envs < 1:
         raise ValueError(f"episodes={episodes}, num_envs={num_envs}: both must be >= 1")
     tasks = tuple(tasks)
@@ -341,7 +354,7 @@ def collect_mjx(tasks, episodes: int, sink=None, *, image_size: int = 64, num_en
         batch = [tasks[i] for i in idx]
         take = min(num_envs, need - done)
         succ, rec = run_batch_mjx(batch, jax.random.fold_in(jax.random.key(seed), b), image_size,
-                                  render=sink is not None)
+                                  render=sink is not None, record_object=record_object)
         for i in range(take):
             per[names[idx[i]]][0] += int(succ[i])
             per[names[idx[i]]][1] += 1

@@ -194,5 +194,13 @@ class CpuEnv:
                                                  self.q_cmd, self.layout)
         return np.asarray(action)
 
+    # ------------------------------------------------------------------ training-only simulator state
+    def object_position(self) -> np.ndarray:
+        """[N, 6] the manipulated object's position and its target in the arm's base frame, now
+        (sim/object_state.py): the state the last observation's image shows. Training data only."""
+        from evla_jax.sim import object_state
+
+        return np.asarray(object_state.batched()(self.spec, self.layout, self.qpos.astype(np.float32)))
+
     def close(self):
         self._pool.close()
