@@ -121,7 +121,7 @@ def main(argv=None):
     from configs import sim as sim_configs
     from evla_jax.data.memory import MemoryDataset
     from evla_jax.sim import collect
-    from evla_jax.training import pipeline
+    from evla_jax.training import aux_object, pipeline
 
     results = {"device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
                "date": time.strftime("%Y-%m-%d %H:%M:%S"), "argv": sys.argv[1:], "variants": {}}
@@ -141,7 +141,8 @@ def main(argv=None):
         """(train, val) episodes of config c's collection (its tasks, look, image size), collected once."""
         tasks = pipeline._collect_tasks(c)
         size = int(c.collect.image_size)
-        key = (tuple((t.name, int(t.appearance)) for t in tasks), size, bool(c.collect.get("wrist", False)))
+        obj = bool(c.collect.get("record_object", False))  # object_pos with every frame (aux loss)
+        key = (tuple((t.name, int(t.appearance)) for t in tasks), size, bool(c.collect.get("wrist", False)), obj)
         if key in datasets:
             return datasets[key]
         t0 = time.monotonic()
@@ -150,11 +151,11 @@ def main(argv=None):
         rep = collect.collect(tasks, episodes, train, image_size=size, num_envs=min(a.num_envs, episodes),
                               wrist=wrist, seed=int(c.seed), order="round" if a.collect_s else "task",
                               budget_s=a.collect_s or None, nthread=os.cpu_count(), progress=False,
-                              parallel_compile=True, log=print)
+                              parallel_compile=True, log=print, record_object=obj)
         val = MemoryDataset(name, image_size=size, wrist=wrist)
         collect.collect(tasks, a.val_episodes, val, image_size=size, num_envs=min(a.num_envs, episodes),
                         wrist=wrist, seed=pipeline.val_seed(c), nthread=os.cpu_count(), progress=False,
-                        pad_batches=True)
+                        pad_batches=True, record_object=obj)
         info = {"seconds": round(time.monotonic() - t0, 1), "train_episodes": train.num_episodes,
                 "train_steps": train.num_steps, "val_episodes": val.num_episodes, "key": str(key),
                 "expert": {k: v["rate"] for k, v in rep["tasks"].items()}}
@@ -181,6 +182,7 @@ def main(argv=None):
             with c.collect.unlocked():
                 c.collect.tasks = a.tasks
         apply_overrides(c, overrides)
+        aux_object.resolve(c)  # train.aux_object_weight > 0: the object head and collect.record_object
         row = {"overrides": overrides}
         try:
             train, val = collected(c)

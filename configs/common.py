@@ -70,6 +70,11 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.fsdp_min_size = 2**18  # parameters smaller than this stay replicated
     c.train.profile = False
     c.train.time_budget_s = 0.0  # > 0: save and stop after this many seconds of training
+    # issue 39: > 0 adds weight * L1 of a training-only head predicting the manipulated object's position
+    # (aux_object_dims 3; 6: + its target) from the image tokens, against the simulator's state recorded
+    # by the collector (training/aux_object.py resolves it into model, loss and collect); 0: off, as before
+    c.train.aux_object_weight = 0.0
+    c.train.aux_object_dims = 3
 
     c.eval = ml_collections.ConfigDict()
     c.eval.enabled = False  # evaluate in the simulator at the end of training

@@ -30,9 +30,11 @@ def get_config(variant: str = "cpu"):
     # val_episodes: more expert episodes per task, collected in the same pass and held out (never
     # trained on) for the open-loop validation while training (data_dir/<name>_val)
     # start_jitter: the arm's start pose randomized (sim/cpu_env.py); exec_noise: the std (m) of the
-    # perturbation of the executed x/y moves, the expert's corrections recorded (sim/collect.py)
+    # perturbation of the executed x/y moves, the expert's corrections recorded (sim/collect.py);
+    # record_object: each frame's object_pos (the simulator's object, training only: the target of
+    # train.aux_object_weight, which turns it on)
     c.collect = dict(enabled=True, suite="real", episodes=20, val_episodes=2, image_size=112, tasks="",
-                     num_envs=16, start_jitter=0.0, exec_noise=0.0)
+                     num_envs=16, start_jitter=0.0, exec_noise=0.0, record_object=False)
 
     c.optim.lr = 3e-4
     c.optim.schedule = "cosine"

@@ -111,6 +111,7 @@ class PolicyTransform:
     use_wrist: bool = False
     use_proprio: bool = True
     waypoint: bool = False  # the model's waypoint_head: emit the auxiliary target (loss.waypoint_weight)
+    object_pos: int = 0  # the model's object_head (3 or 6): emit the object target (loss.object_weight)
     prompt: str = "openvla"  # the prompt layout (actions/tokenizer.py PROMPTS), the model config's
     # training only: the std of Gaussian noise on the normalized proprio (its normalized dims), so
     # the arm's pose is known only roughly and the last centimetres must come from the image; one
@@ -158,7 +159,7 @@ class PolicyTransform:
             max_len=_get(config, ("max_tokens", "max_len", "text_len"), "token length"),
         )
         for name, keys in (("use_wrist", ("use_wrist", "wrist_image")), ("use_proprio", ("use_proprio",)),
-                           ("waypoint", ("waypoint_head",))):
+                           ("waypoint", ("waypoint_head",)), ("object_pos", ("object_head",))):
             try:
                 kw[name] = bool(_get(config, keys, name))
             except AttributeError:
@@ -240,7 +241,27 @@ class PolicyTransform:
                    "pad_mask": jnp.asarray(batch["pad_mask"], dtype=bool)}
         if self.waypoint and "waypoint" in batch:  # the auxiliary target, in the normalized proprio's units
             targets["waypoint"] = self._waypoint_units(batch["waypoint"], ds_idx)
+        if self.object_pos:  # training only: the simulator's object (and target), dataset-normalized
+            if "object_pos" not in batch:
+                raise KeyError("the model has an object head (train.aux_object_weight > 0) but the batch has no "
+                               "object_pos: the dataset was collected without it. Collect it again with "
+                               "collect.record_object=True (under another data.datasets name), or set "
+                               "train.aux_object_weight=0")
+            targets["object_pos"] = self._object_units(batch["object_pos"], ds_idx)
         return obs, targets
+
+    def _object_units(self, object_pos, ds_idx):
+        """Object (and target) positions "B 3|6" (m, the arm's base frame, as the proprio's eef xyz)
+        -> the normalized proprio's xyz scale: 2 (p - q01) / (q99 - q01) - 1 with each dataset's
+        first three proprio dims, so the workspace the gripper covers maps to about [-1, 1]."""
+        st = self._st
+        ds = jnp.asarray(ds_idx)
+        lo, span = st["p_q01"][ds, :3], (st["p_q99"] - st["p_q01"])[ds, :3]
+        p = jnp.asarray(object_pos, jnp.float32)
+        if p.ndim != 2 or p.shape[1] < self.object_pos:
+            raise ValueError(f"object_pos is {p.shape}, the object head wants 'B {self.object_pos}' (or more)")
+        p = p[:, : self.object_pos].reshape(p.shape[0], -1, 3)  # "B 1|2 3": the object (and its target)
+        return (2.0 * (p - lo[:, None]) / jnp.maximum(span[:, None], 1e-6) - 1.0).reshape(p.shape[0], -1)
 
     def _waypoint_units(self, waypoint, ds_idx):
         """Waypoint offsets "B 3" (raw proprio units) -> the normalized proprio's scale, 2 / (q99 - q01)

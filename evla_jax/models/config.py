@@ -148,6 +148,10 @@ class ModelConfig:
     # training-only auxiliary head: the next gripper waypoint relative to the gripper, "B 3", from the
     # mean of the action slots' states (loss.waypoint_weight; data/trajectory.py waypoint_targets)
     waypoint_head: bool = False
+    # training-only auxiliary head (issue 39): the manipulated object's position (3) or it and its
+    # target (6), in dataset-normalized units, attention-pooled from the projector's image tokens
+    # (heads.ObjectPositionHead; loss.object_weight); 0: no head. Policies never read it
+    object_head: int = 0
     # learned action-slot embeddings ("K*D d", as Octo's readout tokens) in place of OFT's zeros: with
     # zeros every slot's layer-0 query is 0, so layer 0 averages all tokens uniformly and the 56 slots
     # leave it identical (docs/learning.md 2.5); OFT / OpenVLA checkpoints have no such tensor

@@ -8,11 +8,13 @@ Trained in full (no LoRA), parameters float32, matmuls in the compute dtype, nor
 LayerNorm eps 1e-5 (PyTorch default, set explicitly). The discrete head is the LM head itself
 (llama.py). Names vs OFT (action_head.model.*): layer_norm1, fc1, mlp_resnet_blocks.i.ffn.0 (LN)
 -> mlp_resnet_blocks[i].norm, ffn.1 (Linear) -> mlp_resnet_blocks[i].fc, layer_norm2, fc2;
-kernels are the transposes of PyTorch's weights. WaypointHead: the training-only auxiliary head.
+kernels are the transposes of PyTorch's weights. WaypointHead and ObjectPositionHead: training-only
+auxiliary heads (no policy output reads them).
 """
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from flax import nnx
 
@@ -65,3 +67,30 @@ class WaypointHead(nnx.Module):
     def __call__(self, hidden):
         """hidden "B K*D d" -> "B 3" float32."""
         return self.fc(self.norm(jnp.mean(hidden.astype(jnp.float32), axis=1).astype(hidden.dtype))).astype(jnp.float32)
+
+
+class ObjectPositionHead(nnx.Module):
+    """Training-only auxiliary head (cfg.object_head = 3 or 6, issue 39): the projector's image tokens
+    "B N d" (the camera's patches as the decoder receives them, before the proprio token joins) ->
+    LayerNorm -> attention pooling with one learned query (softmax over the N patches of
+    LN(x) . q / sqrt(d)) -> Linear(d -> d) -> ReLU -> Linear(d -> out): the manipulated object's
+    position (and its target), dataset-normalized ("B out" float32). It reads only image tokens, so
+    its gradient reaches the vision towers and the projector and nothing it predicts can come from
+    the proprio token or the instruction. Not part of OFT; policies ignore it."""
+
+    def __init__(self, cfg, *, init: layers.ParamInit):
+        out, d = int(cfg.object_head), cfg.llm_width
+        if out not in (3, 6):
+            raise ValueError(f"object_head={out}: use 0 (no head), 3 (the object's position) or 6 (+ its target)")
+        lin = dict(init=init, dtype=cfg.dtype, param_dtype="float32", kernel_init="torch")
+        self.norm = layers.LayerNorm(d, init=init, eps=cfg.head_norm_eps, dtype=cfg.dtype, param_dtype="float32")
+        self.query = nnx.Param(init.normal((d,), d ** -0.5, jnp.float32))
+        self.fc1 = Linear(d, d, **lin)
+        self.fc2 = Linear(d, out, **lin)
+
+    def __call__(self, tokens):
+        """tokens "B N d" -> "B out" float32."""
+        x = self.norm(tokens)
+        scores = jnp.einsum("bnd,d->bn", x.astype(jnp.float32), self.query[...]) / jnp.sqrt(x.shape[-1])
+        pooled = jnp.einsum("bn,bnd->bd", jax.nn.softmax(scores, axis=-1), x.astype(jnp.float32))
+        return self.fc2(layers.relu(self.fc1(pooled.astype(x.dtype)))).astype(jnp.float32)

@@ -16,7 +16,7 @@ The continuous L1 head reads the same K*D states.
     forward(graphdef, state, obs) / predict(graphdef, state, obs): pure versions for jax.jit.
 
 Top-level attribute names follow OpenVLA / OFT: vision_backbone, projector, language_model,
-action_head, proprio_projector (and, off by default, the training-only waypoint_head). This file must not know about losses, optimizers or data.
+action_head, proprio_projector (and, off by default, the training-only waypoint_head and object_head). This file must not know about losses, optimizers or data.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numpy as np
 from flax import nnx
 
 from evla_jax.actions import bins
-from evla_jax.models.heads import L1RegressionActionHead, WaypointHead
+from evla_jax.models.heads import L1RegressionActionHead, ObjectPositionHead, WaypointHead
 from evla_jax.models.layers import ParamInit
 from evla_jax.models.llama import LlamaModel
 from evla_jax.models.projector import FusedMLPProjector, ProprioProjector
@@ -52,6 +52,7 @@ class ForwardOutput:
     cont_actions: Any
     hidden: dict | None = None
     waypoint: Any = None  # "B 3" float32 with cfg.waypoint_head, else None
+    object_pos: Any = None  # "B 3|6" float32 with cfg.object_head (training only), else None
 
 
 def _concrete(x) -> bool:
@@ -73,6 +74,8 @@ class VLA(nnx.Module):
         if cfg.slot_embeddings:  # the text embeddings' init (std 0.02)
             self.action_slot_embeddings = nnx.Param(
                 init.normal((cfg.num_action_tokens, cfg.llm_width), 0.02, jnp.dtype(cfg.param_dtype)))
+        if cfg.object_head:  # last: the other parameters draw the same numbers with or without it
+            self.object_head = ObjectPositionHead(cfg, init=init)
 
     # ------------------------------------------------------------------ checks
     def _check(self, obs: Observation):
@@ -127,6 +130,7 @@ class VLA(nnx.Module):
         vis = self.vision_backbone(images, lang, return_all=return_hidden)
         vis, vis_extra = vis if return_hidden else (vis, {})
         patches = self.projector(vis)
+        object_pos = self.object_head(patches) if cfg.object_head else None  # image tokens only
         if cfg.use_proprio:
             patches = jnp.concatenate([patches, self.proprio_projector(obs.proprio)[:, None, :]], axis=1)
         patches = patches.astype(emb.dtype)
@@ -146,7 +150,8 @@ class VLA(nnx.Module):
         if return_hidden:
             hidden = dict(vision_features=vis, projected=patches, llm_inputs=seq, llm_layers=per_layer,
                           llm_final=h, readout=g, readout_index=idx, **vis_extra)
-        return ForwardOutput(logits=logits, cont_actions=cont, hidden=hidden, waypoint=waypoint)
+        return ForwardOutput(logits=logits, cont_actions=cont, hidden=hidden, waypoint=waypoint,
+                             object_pos=object_pos)
 
     def predict(self, obs: Observation) -> PolicyOutput:
         return policy_from_forward(self(obs), self.cfg)

@@ -3,6 +3,8 @@ token) plus lambda times the L1 error of the continuous head, both on NORMALIZED
 
   L = CE(logits[:, :K*D+1], [action ids..., </s>]) + lambda * mean |cont - a|
       (+ waypoint_weight * mean |waypoint - target|: an optional auxiliary term, off by default)
+      (+ object_weight * mean |object head - object_pos|: the manipulated object's position from the
+       image tokens, issue 39; off by default, and then the loss and gradients are today's)
 
 OpenVLA-OFT trains L1 alone; the joint objective is the paper's point (lambda = 1).
 Pure function of model outputs and targets; knows nothing of optimizers or data loading.
@@ -25,10 +27,12 @@ class LossConfig:
     include_stop_token: bool = True
     mask_padded_actions: bool = False  # OFT trains on the clamped past-the-end steps; Octo masks them
     waypoint_weight: float = 0.0  # > 0: + weight * mean |waypoint - target| (model.waypoint_head)
+    object_weight: float = 0.0  # > 0: + weight * mean |object head - target| (model.object_head; train.aux_object_weight)
 
 
 def action_loss(logits, cont_actions, action_ids, actions, pad_mask, eos_id: int, vocab_size: int,
-                config: LossConfig = LossConfig(), waypoint=None, waypoint_target=None):
+                config: LossConfig = LossConfig(), waypoint=None, waypoint_target=None,
+                object_pos=None, object_target=None):
     """Loss and metrics of one batch.
 
     logits:       "B K*D+1 V" float32, shifted (position i predicts action token i; the last predicts </s>)
@@ -38,6 +42,8 @@ def action_loss(logits, cont_actions, action_ids, actions, pad_mask, eos_id: int
     pad_mask:     "B K" bool, True for real future steps, False past the episode end (clamped copies)
     waypoint, waypoint_target: "B 3" the auxiliary head's output and its target (normalized proprio
                   units, transforms.PolicyTransform); both needed when config.waypoint_weight > 0
+    object_pos, object_target: "B 3|6" the object head's output and the recorded object position
+                  (dataset-normalized, transforms.PolicyTransform); both needed when config.object_weight > 0
     """
     b, k, d = actions.shape
     if logits.shape[1] != k * d + 1:
@@ -68,6 +74,16 @@ def action_loss(logits, cont_actions, action_ids, actions, pad_mask, eos_id: int
         wl1 = jnp.mean(jnp.abs(waypoint.astype(jnp.float32) - waypoint_target.astype(jnp.float32)))
         loss = loss + config.waypoint_weight * wl1
         extra["waypoint_l1"] = wl1
+    if config.object_weight > 0:
+        if object_pos is None or object_target is None:
+            raise ValueError("loss.object_weight > 0 (train.aux_object_weight) needs the model's object head "
+                             "(model.overrides.object_head=3 or 6) and the batch's object_pos, which only datasets "
+                             "collected with collect.record_object=True hold: collect them again with it")
+        if object_pos.shape != object_target.shape:
+            raise ValueError(f"object head gives {object_pos.shape}, the target is {object_target.shape}")
+        ol1 = jnp.mean(jnp.abs(object_pos.astype(jnp.float32) - object_target.astype(jnp.float32)))
+        loss = loss + config.object_weight * ol1
+        extra["object_l1"] = ol1
 
     pred = jnp.argmax(logits[:, : k * d], axis=-1)
     tgt = targets[:, : k * d]

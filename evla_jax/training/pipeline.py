@@ -94,8 +94,10 @@ def ensure_sim_dataset(config, log=print) -> None:
     size, wrist = int(c.image_size), bool(c.get("wrist", False))
     log(f"dataset {path} is missing: collecting {c.episodes} expert episodes per task of suite "
         f"{c.suite!r}" + (f" (+{n_val} held out for validation)" if n_val else "") + " (once)")
-    writer = EpisodeWriter(config.data.data_dir, name, size, wrist=wrist)
-    val_writer = EpisodeWriter(config.data.data_dir, val_dataset_name(name), size, wrist=wrist) if n_val else None
+    obj = bool(c.get("record_object", False))
+    writer = EpisodeWriter(config.data.data_dir, name, size, wrist=wrist, object_pos=obj)
+    val_writer = (EpisodeWriter(config.data.data_dir, val_dataset_name(name), size, wrist=wrist, object_pos=obj)
+                  if n_val else None)
     sink = collect.HoldoutSink(writer, val_writer, int(c.episodes)) if n_val else writer
     try:
         report = collect.collect(_collect_tasks(config), int(c.episodes) + n_val, sink, image_size=size,
@@ -213,7 +215,10 @@ def _check_collect_record(path: str, wanted: dict) -> None:
 def _collect_options(c) -> dict:
     """config.collect's options of how the expert's episodes are run (sim.collect.collect), the same
     for the training, held-out and validation collections; absent keys (older configs): off."""
-    return dict(start_jitter=float(c.get("start_jitter", 0.0)), exec_noise=float(c.get("exec_noise", 0.0)))
+    opts = dict(start_jitter=float(c.get("start_jitter", 0.0)), exec_noise=float(c.get("exec_noise", 0.0)))
+    if c.get("record_object", False):  # only then: the records of datasets without it stay as they were
+        opts["record_object"] = True  # object_pos with every frame (train.aux_object_weight)
+    return opts
 
 
 def _collect_tasks(config):
@@ -352,6 +357,9 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
     # the persistent XLA cache under the run folder (on accelerators by default; EVLA_JAX_CACHE
     # decides first): a resumed or repeated run compiles nothing it compiled before
     jax_cache.enable(config.workdir)
+    from evla_jax.training import aux_object
+
+    aux_object.resolve(config)  # train.aux_object_weight > 0: the object head, its loss, its data
     mcfg = trainer.model_config_from(config)
     tokenizer = get_tokenizer(config.model.get("tokenizer"))
     check_fits(tokenizer, mcfg.first_bin_id, f"model {mcfg.name!r}")

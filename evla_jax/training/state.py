@@ -59,7 +59,8 @@ def make_train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, *,
         out = model(obs)
         return action_loss(out.logits, out.cont_actions, targets["action_ids"], targets["actions"],
                            targets["pad_mask"], eos_id=eos_id, vocab_size=vocab_size,
-                           config=loss_config, waypoint=out.waypoint, waypoint_target=targets.get("waypoint"))
+                           config=loss_config, waypoint=out.waypoint, waypoint_target=targets.get("waypoint"),
+                           object_pos=out.object_pos, object_target=targets.get("object_pos"))
 
     def step(state: TrainState, obs, targets):
         rng = jax.random.fold_in(state.rng, state.step)
@@ -84,7 +85,8 @@ def make_eval_step(graphdef: nnx.GraphDef, *, eos_id: int, vocab_size: int,
         _, metrics = action_loss(out.logits, out.cont_actions, targets["action_ids"],
                                  targets["actions"], targets["pad_mask"], eos_id=eos_id,
                                  vocab_size=vocab_size, config=loss_config, waypoint=out.waypoint,
-                                 waypoint_target=targets.get("waypoint"))
+                                 waypoint_target=targets.get("waypoint"), object_pos=out.object_pos,
+                                 object_target=targets.get("object_pos"))
         return metrics
 
     return step

@@ -149,6 +149,8 @@ class FakeSource:
         }
         if getattr(self.mcfg, "waypoint_head", False):
             targets["waypoint"] = rng.uniform(-1, 1, size=(self.batch_size, 3)).astype(np.float32)
+        if getattr(self.mcfg, "object_head", 0):
+            targets["object_pos"] = rng.uniform(-1, 1, size=(self.batch_size, self.mcfg.object_head)).astype(np.float32)
         return jax.tree_util.tree_map(np.asarray, obs), targets
 
     def state(self) -> dict:
