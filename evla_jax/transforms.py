@@ -130,6 +130,8 @@ class PolicyTransform:
         if not all(v >= 0 for v in np.atleast_1d(pn)):
             raise ValueError(f"proprio_noise={self.proprio_noise} must be >= 0 (the std, in normalized units)")
         object.__setattr__(self, "proprio_noise", pn)
+        if int(self.object_pos) not in (0, 3, 6):
+            raise ValueError(f"object_pos={self.object_pos}: use 0 (no object head), 3 or 6 (the model's object_head)")
         st = self.statistics
         st = (st,) if isinstance(st, DatasetStatistics) else tuple(st)
         if not st:
@@ -161,7 +163,8 @@ class PolicyTransform:
         for name, keys in (("use_wrist", ("use_wrist", "wrist_image")), ("use_proprio", ("use_proprio",)),
                            ("waypoint", ("waypoint_head",)), ("object_pos", ("object_head",))):
             try:
-                kw[name] = bool(_get(config, keys, name))
+                v = _get(config, keys, name)
+                kw[name] = int(v or 0) if name == "object_pos" else bool(v)  # the head's 3 or 6 numbers
             except AttributeError:
                 pass
         try:

@@ -21,7 +21,8 @@ from flax import nnx
 from evla_jax.models import layers
 
 # Parts that are trained in full even when LoRA is on (new modules, not in the pretrained VLM).
-FULLY_TRAINED = ("action_head", "proprio_projector", "film_scale", "film_shift", "action_slot_embeddings")
+FULLY_TRAINED = ("action_head", "proprio_projector", "film_scale", "film_shift", "action_slot_embeddings",
+                 "object_head")
 
 
 class Linear(nnx.Module):
