@@ -14,6 +14,8 @@ around zero. So validation measures, on expert episodes that were never trained 
   val_waypoint_l1 / val_waypoint_const / val_waypoint_ratio   with model.waypoint_head: the
                 auxiliary head's mean |error| against its target (normalized proprio units), the best
                 constant's (per-dimension median) and their ratio: does the head find the object?
+  val_object_l1 / val_object_const / val_object_ratio   with model.object_head (train.aux_object_weight):
+                the same for the object head against the recorded object_pos (dataset-normalized)
 
 Images go through the shared transform's INFERENCE path (the eval centre crop, no augmentation),
 exactly what a restored policy sees. Closed-loop success is not computed here (that needs the
@@ -53,9 +55,14 @@ class OpenLoopValidator:
             ids = jnp.argmax(out.logits[:, :n_act, lo:vocab], axis=-1) + lo
             b, k, d = out.cont_actions.shape
             wp = out.waypoint if out.waypoint is not None else jnp.zeros((b, 3), jnp.float32)
+            if out.object_pos is not None:  # the aux head rides in the waypoint slot's tuple
+                wp = (wp, out.object_pos)
             return out.cont_actions.astype(jnp.float32), ids.reshape(b, k, d).astype(jnp.int32), wp
 
         self._run = jax.jit(run)
+        self.objects = None
+        if all("object_pos" in tg for _, tg in self.prepared):
+            self.objects = np.concatenate([np.asarray(tg["object_pos"]) for _, tg in self.prepared])
         self.waypoints = None
         if all("waypoint" in tg for _, tg in self.prepared):  # the transform's waypoint (model.waypoint_head)
             self.waypoints = np.concatenate([np.asarray(tg["waypoint"]) for _, tg in self.prepared])
@@ -76,9 +83,14 @@ class OpenLoopValidator:
             c, i, w = self._run(trainable, frozen, obs)
             cont.append(np.asarray(c))
             ids.append(np.asarray(i))
-            wps.append(np.asarray(w))
+            wps.append(w)
         out = (np.concatenate(cont), np.concatenate(ids))
-        return out + (np.concatenate(wps),) if waypoints else out
+        if not waypoints:
+            return out
+        if isinstance(wps[0], tuple):  # (waypoint, object head)
+            self._object_pred = np.concatenate([np.asarray(o) for _, o in wps])
+            return out + (np.concatenate([np.asarray(w) for w, _ in wps]),)
+        return out + (np.concatenate([np.asarray(w) for w in wps]),)
 
     def __call__(self, trainable, frozen) -> dict[str, float]:
         cont, ids, wp = self.predict(trainable, frozen, waypoints=True)
@@ -88,6 +100,11 @@ class OpenLoopValidator:
             err = float(np.abs(wp - t).mean())
             const = float(np.abs(np.median(t, axis=0) - t).mean())
             m.update(val_waypoint_l1=err, val_waypoint_const=const, val_waypoint_ratio=err / max(const, 1e-12))
+        if self.objects is not None and getattr(self, "_object_pred", None) is not None:
+            t = np.asarray(self.objects, np.float64)
+            err = float(np.abs(self._object_pred - t).mean())
+            const = float(np.abs(np.median(t, axis=0) - t).mean())
+            m.update(val_object_l1=err, val_object_const=const, val_object_ratio=err / max(const, 1e-12))
         return m
 
 
