@@ -8,6 +8,9 @@
 #   carry: .wheels (benchmarks/fetch_wheels.sh)
 #   VARIANTS: the processes' variant lists, separated by '|'; S the seconds of each process;
 #   SAVE=name tars that variant's run folder (last checkpoint) to $OUT.
+#   The auxiliary object-position loss (training/aux_object.py) is one override, e.g.
+#   VARIANTS="base: | aux: train.aux_object_weight=0.5 | aux6: train.aux_object_weight=0.5 train.aux_object_dims=6"
+#   (it records object_pos while collecting: that variant collects its own copy of the same episodes).
 source benchmarks/gpu_setup.sh
 export XLA_PYTHON_CLIENT_PREALLOCATE=false XLA_PYTHON_CLIENT_MEM_FRACTION=${MEM:-0.15} PYTHONUNBUFFERED=1
 S=${S:-520}; EP=${EP:-12}

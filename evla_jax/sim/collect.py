@@ -6,7 +6,7 @@ batch's frames on the device.
 
   python -m evla_jax.sim.collect --suite=real --episodes=100 --out=DIR [--image_size=224]
       [--tasks=pick_block_away,open_drawer] [--num_envs=16] [--wrist] [--action_mode=delta]
-      [--seed=0] [--name=evla_sim_real] [--dry_run --report=FILE.json]
+      [--seed=0] [--name=evla_sim_real] [--record_object] [--dry_run --report=FILE.json]
 
 Episodes run in batches of num_envs per task; only successful episodes are written (reported per
 task). The stored action's gripper is LIBERO's RAW convention (-1 open .. +1 close), so the data
@@ -386,6 +386,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--exec_noise", type=float, default=0.0,
                     help="std (m) of the perturbation of the executed x/y moves (recovery data; 0: none)")
+    ap.add_argument("--record_object", action="store_true",
+                    help="also store each frame's object_pos (the manipulated object and its target, base frame; "
+                         "the training-only target of train.aux_object_weight)")
     ap.add_argument("--dry_run", action="store_true", help="measure success only: no images, no dataset")
     ap.add_argument("--report", default="", help="write per-task success rates to this JSON file")
     ap.add_argument("--debug", action="store_true", help="tracebacks instead of one-line errors (or EVLA_DEBUG=1)")
@@ -401,12 +404,13 @@ def main(argv=None):
     writer = None
     if not args.dry_run:
         from evla_jax.data.write import EpisodeWriter
-        writer = EpisodeWriter(args.out, args.name or f"evla_sim_{args.suite}", args.image_size, wrist=args.wrist)
+        writer = EpisodeWriter(args.out, args.name or f"evla_sim_{args.suite}", args.image_size, wrist=args.wrist,
+                               object_pos=args.record_object)
     report = {"suite": args.suite, "episodes_per_task": args.episodes, "seed": args.seed}
     try:
         done = collect(tasks, args.episodes, writer, image_size=args.image_size, wrist=args.wrist,
                        num_envs=args.num_envs, action_mode=args.action_mode, seed=args.seed,
-                       exec_noise=args.exec_noise)
+                       exec_noise=args.exec_noise, record_object=args.record_object and writer is not None)
     except BaseException:
         if writer is not None:
             writer.abort()

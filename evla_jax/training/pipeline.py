@@ -94,10 +94,9 @@ def ensure_sim_dataset(config, log=print) -> None:
     size, wrist = int(c.image_size), bool(c.get("wrist", False))
     log(f"dataset {path} is missing: collecting {c.episodes} expert episodes per task of suite "
         f"{c.suite!r}" + (f" (+{n_val} held out for validation)" if n_val else "") + " (once)")
-    obj = bool(c.get("record_object", False))
-    writer = EpisodeWriter(config.data.data_dir, name, size, wrist=wrist, object_pos=obj)
-    val_writer = (EpisodeWriter(config.data.data_dir, val_dataset_name(name), size, wrist=wrist, object_pos=obj)
-                  if n_val else None)
+    obj = {"object_pos": True} if c.get("record_object", False) else {}  # object_pos with every frame
+    writer = EpisodeWriter(config.data.data_dir, name, size, wrist=wrist, **obj)
+    val_writer = EpisodeWriter(config.data.data_dir, val_dataset_name(name), size, wrist=wrist, **obj) if n_val else None
     sink = collect.HoldoutSink(writer, val_writer, int(c.episodes)) if n_val else writer
     try:
         report = collect.collect(_collect_tasks(config), int(c.episodes) + n_val, sink, image_size=size,
