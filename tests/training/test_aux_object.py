@@ -153,7 +153,7 @@ def test_resolve_turns_the_weight_into_head_loss_and_collection():
         aux_object.resolve(c)
 
 
-@pytest.mark.parametrize("head", [0, 3])
+@pytest.mark.parametrize("head", [pytest.param(0, marks=pytest.mark.slow), 3])  # 0: test_restore_policy.py covers it
 def test_checkpoints_with_and_without_the_head_restore_for_evaluation(tmp_path, head):
     """A run trained with the aux loss saves the head (its config names it) and restores for
     evaluation and export (restore_policy, load_policy) as one trained without it does."""
