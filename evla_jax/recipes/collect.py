@@ -43,8 +43,9 @@ def ensure_sim_dataset(config, log=print) -> None:
     size, wrist = int(c.image_size), bool(c.get("wrist", False))
     log(f"dataset {path} is missing: collecting {c.episodes} expert episodes per task of suite "
         f"{c.suite!r}" + (f" (+{n_val} held out for validation)" if n_val else "") + " (once)")
-    writer = EpisodeWriter(config.data.data_dir, name, size, wrist=wrist)
-    val_writer = EpisodeWriter(config.data.data_dir, val_dataset_name(name), size, wrist=wrist) if n_val else None
+    obj = {"object_pos": True} if c.get("record_object", False) else {}  # object_pos with every frame
+    writer = EpisodeWriter(config.data.data_dir, name, size, wrist=wrist, **obj)
+    val_writer = EpisodeWriter(config.data.data_dir, val_dataset_name(name), size, wrist=wrist, **obj) if n_val else None
     sink = collect.HoldoutSink(writer, val_writer, int(c.episodes)) if n_val else writer
     try:
         report = collect.collect(_collect_tasks(config), int(c.episodes) + n_val, sink, image_size=size,
@@ -162,7 +163,10 @@ def _check_collect_record(path: str, wanted: dict) -> None:
 def _collect_options(c) -> dict:
     """config.collect's options of how the expert's episodes are run (sim.collect.collect), the same
     for the training, held-out and validation collections; absent keys (older configs): off."""
-    return dict(start_jitter=float(c.get("start_jitter", 0.0)), exec_noise=float(c.get("exec_noise", 0.0)))
+    opts = dict(start_jitter=float(c.get("start_jitter", 0.0)), exec_noise=float(c.get("exec_noise", 0.0)))
+    if c.get("record_object", False):  # only then: the records of datasets without it stay as they were
+        opts["record_object"] = True  # object_pos with every frame (train.aux_object_weight)
+    return opts
 
 
 def _collect_tasks(config):

@@ -162,6 +162,9 @@ def train_from_config(config, log=print, memory: dict | None = None, progress: b
     # the persistent XLA cache under the run folder (on accelerators by default; EVLA_JAX_CACHE
     # decides first): a resumed or repeated run compiles nothing it compiled before
     jax_cache.enable(config.workdir)
+    from evla_jax.training import aux_object
+
+    aux_object.resolve(config)  # train.aux_object_weight > 0: the object head, its loss, its data
     mcfg = trainer.model_config_from(config)
     tokenizer = get_tokenizer(config.model.get("tokenizer"))
     check_fits(tokenizer, mcfg.first_bin_id, f"model {mcfg.name!r}")
