@@ -24,7 +24,7 @@ from tests.training.test_memory_source import config_and_episodes
 
 c, ds, _ = config_and_episodes(sys.argv[1])
 out = train_from_config(c, log=print, memory={ds.name: ds}, progress=False)
-print("RESULT", json.dumps({"loss": [h["loss"] for h in out["train"]["history"]],
+print("RESULT", json.dumps({"loss": [h["loss"] for h in out["train"]["history"] if h.get("kind", "train") == "train"],
                             "stats": out["statistics"][ds.name]["num_transitions"]}))
 '''
 
