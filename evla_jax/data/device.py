@@ -269,7 +269,7 @@ class DeviceSource:
 
 
 def device_source(config, kind: str, make_iterator: Callable, transform, log=print) -> DeviceSource:
-    """config.data.device_resident's source (training/pipeline.py): the frames of the loader that
+    """config.data.device_resident's source (recipes/pipeline.py): the frames of the loader that
     `make_iterator(None)` opens, checked against config.data.device_budget_gib and the device."""
     import jax
 
