@@ -28,11 +28,6 @@ import shutil
 import sys
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-
-
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--platform", choices=["cpu", "gpu"], default=None)
@@ -67,7 +62,6 @@ def parse_args(argv=None):
     a.eval_episodes, a.eval_s = d(a.eval_episodes, 4, 600), d(a.eval_s, 40, 200)
     a.eval_suites = d(a.eval_suites, "real:2,ood_env:1", "ood_env:20,ood_tasks:60,real:40")
     return a
-
 
 def main(argv=None):
     a = parse_args(argv)
@@ -151,7 +145,7 @@ def main(argv=None):
     # ---- flops
     t0 = time.monotonic()
     try:
-        import train_step as TS
+        from benchmarks import train_step as TS
 
         f = TS.forward_flops(mcfg, bs)
         tf = 3 * f * sps
@@ -240,7 +234,6 @@ def main(argv=None):
                                   "success_rate", "ci95", "compiles", "cache_hits", "error") if x in r}
         print(f"{k_:8s} {r['wall_s']:7.1f}s  {json.dumps(keep)}")
     print(f"written: {a.out}")
-
 
 if __name__ == "__main__":
     main()
