@@ -28,6 +28,7 @@ import shutil
 import sys
 import time
 
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--platform", choices=["cpu", "gpu"], default=None)
@@ -62,6 +63,7 @@ def parse_args(argv=None):
     a.eval_episodes, a.eval_s = d(a.eval_episodes, 4, 600), d(a.eval_s, 40, 200)
     a.eval_suites = d(a.eval_suites, "real:2,ood_env:1", "ood_env:20,ood_tasks:60,real:40")
     return a
+
 
 def main(argv=None):
     a = parse_args(argv)
@@ -234,6 +236,7 @@ def main(argv=None):
                                   "success_rate", "ci95", "compiles", "cache_hits", "error") if x in r}
         print(f"{k_:8s} {r['wall_s']:7.1f}s  {json.dumps(keep)}")
     print(f"written: {a.out}")
+
 
 if __name__ == "__main__":
     main()
