@@ -22,7 +22,7 @@ from evla_jax.models import layers
 
 # Parts that are trained in full even when LoRA is on (new modules, not in the pretrained VLM).
 FULLY_TRAINED = ("action_head", "proprio_projector", "film_scale", "film_shift", "action_slot_embeddings",
-                 "object_head")
+                 "waypoint_head", "object_head")
 
 
 class Linear(nnx.Module):

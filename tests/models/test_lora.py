@@ -82,6 +82,20 @@ def test_trainable_filter(cfg, lora_model, base_model):
     assert len(jax.tree.leaves(nnx.state(m0, lora.trainable_filter(cfg0)))) == len(jax.tree.leaves(nnx.state(m0)))
 
 
+def test_the_training_only_heads_are_trained_in_full_under_lora(cfg):
+    """The auxiliary heads are new modules (not in the pretrained VLM): with LoRA on, every one of
+    their parameters is trainable and none of them carries an adapter."""
+    c = cfg.replace(waypoint_head=True, object_head=3)
+    model = c.create(jax.random.key(1))
+    chosen = {p for p, _ in nnx.to_flat_state(nnx.state(model, lora.trainable_filter(c)))}
+    every = {p for p, _ in nnx.to_flat_state(nnx.state(model, nnx.Param))}
+    for head in ("waypoint_head", "object_head"):
+        params = {p for p in every if p[0] == head}
+        assert params, head
+        assert params <= chosen, (head, sorted(params - chosen))
+        assert not any(p[-1].startswith("lora_") for p in params), head
+
+
 def test_gradients_reach_lora_b_and_heads_only_where_used(cfg, obs):
     """With B = 0, dL/dA is exactly 0 and dL/dB is not; blocks after the feature block get none.
     Runs the remat + scan path that the 7B training uses."""
