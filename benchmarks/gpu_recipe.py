@@ -43,11 +43,10 @@ def parse_args(argv=None):
     p.add_argument("--collect_episodes", type=int, default=None, help="attempts per task")
     p.add_argument("--train_s", type=float, default=None)
     p.add_argument("--train_steps", type=int, default=None)
-    p.add_argument("--eval_episodes", type=int, default=None, help="episodes in the one eval batch")
     p.add_argument("--eval_s", type=float, default=None)
     p.add_argument("--eval_suites", default=None,
                    help="suite:episodes_per_task,... in the one eval batch (default ood_env:20,ood_tasks:60,real:40, in batches of --eval_batch; "
-                        "quick: real:2); --eval_episodes then is ignored")
+                        "quick: real:2,ood_env:1)")
     p.add_argument("--eval_batch", type=int, default=240, help="envs per eval batch (one program for all)")
     p.add_argument("--eval_stream", choices=["eval", "val"], default="eval",
                    help="eval: the final evaluation seeds (config.eval.seed); val: the validation seeds (choose recipes there)")
@@ -60,7 +59,7 @@ def parse_args(argv=None):
     a.collect_s, a.collect_envs = d(a.collect_s, 60, 110), d(a.collect_envs, 4, 1024)
     a.collect_episodes = d(a.collect_episodes, 2, 200)
     a.train_s, a.train_steps = d(a.train_s, 40, 200), d(a.train_steps, 4, 6000)
-    a.eval_episodes, a.eval_s = d(a.eval_episodes, 4, 600), d(a.eval_s, 40, 200)
+    a.eval_s = d(a.eval_s, 40, 200)
     a.eval_suites = d(a.eval_suites, "real:2,ood_env:1", "ood_env:20,ood_tasks:60,real:40")
     return a
 
@@ -180,18 +179,20 @@ def main(argv=None):
     success, done = np.zeros(n, bool), np.zeros(n, bool)
     B = min(n, a.eval_batch)  # every batch the same N: one compiled program for every suite
 
+    suite_of, task_of = np.asarray([r[0] for r in rows]), np.asarray([r[1] for r in rows])
+
     def summarize():
         suites = {}
-        for sname in dict.fromkeys(r[0] for r in rows):
-            m = np.asarray([r[0] == sname for r in rows]) & done
+        for sname in dict.fromkeys(suite_of):
+            m = (suite_of == sname) & done
             if not m.any():
                 continue
             k_s, n_s = int(success[m].sum()), int(m.sum())
             per_task = {}
-            for t in dict.fromkeys(r[1] for r in rows if r[0] == sname):
-                mt = m & np.asarray([r[1] == t for r in rows])
-                per_task[t] = f"{int(success[mt].sum())}/{int(mt.sum())}"
-            suites[sname] = dict(episodes=n_s, successes=k_s, success_rate=k_s / n_s,
+            for t in dict.fromkeys(task_of[suite_of == sname]):
+                mt = m & (task_of == t)
+                per_task[str(t)] = f"{int(success[mt].sum())}/{int(mt.sum())}"
+            suites[str(sname)] = dict(episodes=n_s, successes=k_s, success_rate=k_s / n_s,
                                  ci95=report.wilson(k_s, n_s), per_task=per_task)
         return suites
 

@@ -13,7 +13,7 @@
 #   profile  benchmarks/gpu_sim_profile.py: the control step by stage (render, IK, success, control,
 #            physics variants checked by expert success + MJX vs MuJoCo C, the one rollout program),
 #            N 4096 1024, 64 and 128 px                           -> $OUT/gpu_sim_profile.json (+ .log)
-#   recipe   benchmarks/gpu_recipe.py (extra arguments in RECIPE_ARGS): collect on MJX, train `small` from device-resident memory, evaluate 600
+#   recipe   benchmarks/gpu_recipe.py (extra arguments in RECIPE_ARGS): collect on MJX, train `small` from device-resident memory, evaluate 960
 #            episodes on MJX in one program, train-step steps/s and bf16 fraction -> $OUT/recipe.json
 #   physics  benchmarks/gpu_sim_profile.py --stages physics: the physics variants alone (solver and
 #            line-search iterations, substeps, contact pairs), each timed at N=4096 and checked by
