@@ -61,6 +61,14 @@ def _scratch(c, variant: str):
         cpu_sized_model(c)
         c.data.shuffle_buffer = 5000
         c.data.augment = False
+        # sim.py:cpu's ingredients that made its policy read the image (docs/learning.md 2.7-2.9),
+        # carried over unmeasured on LIBERO: noise on the eef's x and y in the proprio token (the
+        # last centimetres of the reach must come from the image) and each episode's first 8
+        # frames shown 3 times (the approach, where the layout decides the motion)
+        c.data.proprio_noise = 0.15
+        c.data.proprio_noise_dims = "x,y"
+        c.data.head_frames = 8
+        c.data.head_repeat = 3
         c.optim.lr = 5e-4
         c.optim.warmup_steps = 100
         c.optim.total_steps = 8000
