@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import sys
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
@@ -60,6 +61,7 @@ _VIDEOS = flags.DEFINE_integer("videos", 2, "Sample episodes per cell saved as g
 _OUT = flags.DEFINE_string("out", None, "Folder for run folders (default: <the checkpoint's run folder>/eval, else <workdir>/eval).")
 _NAME = flags.DEFINE_string("name", None, "Run folder name (default eval_<time>).")
 _LIBERO = flags.DEFINE_string("libero_suites", "libero_spatial", "LIBERO suites (benchmark=libero).")
+_LTASKS = flags.DEFINE_string("libero_tasks", "", "Comma-separated task indices of each LIBERO suite (default: all).")
 _TRIALS = flags.DEFINE_integer("trials", 50, "LIBERO trials per task.", lower_bound=1)
 _WORKERS = flags.DEFINE_integer("workers", 0, "LIBERO worker processes (0: one per core).", lower_bound=0)
 flags.DEFINE_bool("debug", False, "Show tracebacks instead of one-line errors (or EVLA_DEBUG=1).")
@@ -127,10 +129,18 @@ def main(argv):
 
         if not ckpt:
             raise app.UsageError("--checkpoint=DIR is required for --benchmark=libero")
+        # every episode goes to <out>/<name>/episodes_log.jsonl as it ends: rerun with the same
+        # --name (and settings) to resume an interrupted evaluation
+        name = _NAME.value or time.strftime("eval_%Y%m%d_%H%M%S")
+        try:
+            ltasks = [int(t) for t in _LTASKS.value.split(",") if t.strip()] or None
+        except ValueError:
+            raise app.UsageError(f"--libero_tasks={_LTASKS.value!r}: comma-separated task indices, e.g. 0,1,2")
         res = libero.run_libero(ckpt, suites=_LIBERO.value.split(","), trials=_TRIALS.value,
                                 ensemblers=parse_ensemblers(_ENS.value or "adahorizon"),
-                                seed=seeds[0] if seeds else eval_seed(cfg),
-                                workers=_WORKERS.value or None, out_dir=out, name=_NAME.value, step=_STEP.value)
+                                seed=seeds[0] if seeds else eval_seed(cfg), tasks=ltasks,
+                                workers=_WORKERS.value or None, out_dir=out, name=name, step=_STEP.value,
+                                log_path=os.path.join(out, name, "episodes_log.jsonl"))
         print(res["summary"])
         print(f"reports: {res['run_dir']}")
         return

@@ -1,7 +1,11 @@
 """The LIBERO runner, with OpenVLA-OFT's evaluation protocol (SPEC section 5).
 
   run_libero(policy_or_checkpoint, suites=("libero_spatial",), trials=50, ensemblers=("adahorizon",),
-             seed=7, workers=None, out_dir=None, ...) -> {"summary", "records", "per_cell", "run_dir"}
+             seed=7, workers=None, out_dir=None, log_path=None, ...) -> {"summary", "records", "per_cell", "run_dir"}
+
+An evaluation of 500 episodes takes hours on a CPU: with `log_path` every episode is appended to a
+JSON-lines log as it ends (a header line with the run's settings first), and a rerun with the same
+log and settings runs only the episodes it lacks (eval.py --benchmark=libero --name=X resumes X).
 
 Protocol: the four suites (plus libero_90), the benchmark's fixed init states (trial i uses init
 state i), 50 trials per task; per episode env.reset(), set_init_state, 10 wait steps of the no-op
@@ -249,11 +253,70 @@ class _Pool:
                 p.terminate()
 
 
+def _log_header(policy, suites, cells, trials, seed, max_steps, tasks) -> dict:
+    return {"header": {"benchmark": "libero", "policy": getattr(policy, "name", "policy"), "suites": list(suites),
+                       "cells": list(cells), "trials": int(trials), "seed": int(seed),
+                       "max_steps": None if max_steps is None else int(max_steps),
+                       "tasks": None if tasks is None else [int(t) for t in tasks]}}
+
+
+def read_log(path: str, header: dict) -> list:
+    """The records of an episode log written by an earlier run with the same settings (`header`,
+    _log_header's); [] when there is none. A last line cut mid-write (the run was killed) is
+    dropped; a log of other settings is an error that names the fix."""
+    if not os.path.exists(path):
+        return []
+    with open(path) as f:
+        lines = f.read().split("\n")
+    import json
+
+    rows = []
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i < len(lines) - 2:  # only the last line may be cut short
+                raise ValueError(f"episode log {path} line {i + 1} is not JSON: delete the log or pass another --name")
+    if not rows:
+        return []
+    if rows[0] != header:
+        was = rows[0].get("header", rows[0])
+        diff = {k: (was.get(k), v) for k, v in header["header"].items() if was.get(k) != v}
+        raise ValueError(f"episode log {path} was written with other settings {diff} (was, now): rerun with "
+                         f"those settings to resume it, or pass another --name")
+    return [r for r in rows[1:] if "task" in r]
+
+
+class _EpisodeLog:
+    """Append-only JSON lines: the header, then one record per finished episode, flushed each time."""
+
+    def __init__(self, path: str, header: dict, fresh: bool):
+        import json
+
+        self._json = json
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        self.f = open(path, "w" if fresh else "a")
+        if fresh:
+            self.write(header)
+
+    def write(self, row: dict):
+        self.f.write(self._json.dumps(row) + "\n")
+        self.f.flush()
+        os.fsync(self.f.fileno())
+
+    def close(self):
+        self.f.close()
+
+
 def run_suite(policy, suite: str, cell, ensembler, pool: _Pool, trials: int = 50, seed: int = 7,
               tasks: Sequence[int] | None = None, max_steps: int | None = None, videos: int = 0,
-              progress: bool = True, task_offset: int = 0):
+              progress: bool = True, task_offset: int = 0, skip=(), on_record=None):
     """One suite, one ensembler: every (task, trial) job over the pool's worker processes.
-    Returns (records, horizon counts "K", videos). Task ids for the policy are task_offset + task index."""
+    Returns (records, horizon counts "K", videos). Task ids for the policy are task_offset + task index.
+    `skip`: (task name, trial) pairs already done (a resumed run); `on_record(rec)` is called as each
+    episode ends (the episode log)."""
     import jax
     import jax.numpy as jnp
     from tqdm.auto import tqdm
@@ -263,7 +326,10 @@ def run_suite(policy, suite: str, cell, ensembler, pool: _Pool, trials: int = 50
     names, instructions, _ = suite_tasks(suite)
     task_ids = list(range(len(names))) if tasks is None else list(tasks)
     limit = min(MAX_STEPS[suite], max_steps or MAX_STEPS[suite])
-    jobs = collections.deque((t, i) for t in task_ids for i in range(trials))
+    skip = set(skip)
+    jobs = collections.deque((t, i) for t in task_ids for i in range(trials) if (names[t], i) not in skip)
+    if not jobs:
+        return [], np.zeros(policy.chunk_len, np.int64), []
     W = len(pool.conns)
     K, D = policy.chunk_len, policy.action_dim
     groups = [control.Group(ensembler, W)]
@@ -334,6 +400,8 @@ def run_suite(policy, suite: str, cell, ensembler, pool: _Pool, trials: int = 50
                                     "episode": trial, "success": bool(done), "length": int(steps[w]),
                                     "max_steps": limit, "queries": nq[w],
                                     "mean_horizon": float(hsum[w] / max(nq[w], 1))})
+                    if on_record is not None:
+                        on_record(records[-1])
                     if frames[w]:
                         vids.append({"suite": suite, "task": names[tk], "cell": cell, "episode": trial,
                                      "success": bool(done), "frames": np.stack(frames[w])})
@@ -367,9 +435,10 @@ def run_libero(policy, suites: Sequence[str] = ("libero_spatial",), trials: int 
                ensemblers: Sequence = ("adahorizon",), seed: int = 7, workers: int | None = None,
                out_dir: str | None = None, name: str | None = None, step: int | None = None,
                tasks: Sequence[int] | None = None, max_steps: int | None = None, videos: int = 1,
-               progress: bool = True, jpeg: bool = True) -> dict:
+               progress: bool = True, jpeg: bool = True, log_path: str | None = None) -> dict:
     """Evaluate `policy` (a Policy, or a checkpoint folder for load_policy) on LIBERO suites with
-    each ensembler; reports as the sim sweep's (report.py) when `out_dir` is given."""
+    each ensembler; reports as the sim sweep's (report.py) when `out_dir` is given. `log_path`: the
+    episode log (module docstring), resumed when it exists."""
     from evla_jax.evaluation import policy as P
     from evla_jax.evaluation import report, sweep
 
@@ -389,19 +458,34 @@ def run_libero(policy, suites: Sequence[str] = ("libero_spatial",), trials: int 
     make = sweep.ensembler_factory(policy)  # the policy's chunk length, action dim and statistics
     t0 = time.time()
     records, horizons, vids = [], {}, []
+    log = None
+    if log_path:
+        header = _log_header(policy, suites, [c.label for c in cells], trials, seed, max_steps, tasks)
+        records = read_log(log_path, header)
+        if records:
+            print(f"resuming {log_path}: {len(records)} episodes done", file=sys.stderr)
+        log = _EpisodeLog(log_path, header, fresh=not os.path.exists(log_path) or not records)
+    done = collections.defaultdict(set)
+    for r in records:
+        done[(r["suite"], r["cell"])].add((r["task"], int(r["episode"])))
     for s in suites:
         n_jobs = trials * (len(tasks) if tasks is not None else len(suite_tasks(s)[0]))
+        if all(len(done[(s, c.label)]) >= n_jobs for c in cells):
+            continue  # every episode of this suite is in the resumed log
         pool = _Pool(max(1, min(workers, n_jobs)), s, policy.needs_wrist, seed, RESOLUTION, jpeg)
         try:
             for c in cells:
                 ens = make({"name": c.ensembler, **dict(c.options)})[0]
                 r, h, v = run_suite(policy, s, c.label, ens, pool, trials=trials, seed=seed, tasks=tasks,
-                                    max_steps=max_steps, videos=videos, progress=progress, task_offset=offsets[s])
+                                    max_steps=max_steps, videos=videos, progress=progress, task_offset=offsets[s],
+                                    skip=done[(s, c.label)], on_record=log.write if log else None)
                 records += r
                 vids += v
                 horizons[c.label] = horizons.get(c.label, 0) + h
         finally:
             pool.close()
+    if log is not None:
+        log.close()
     meta = {"benchmark": "libero", "policy": getattr(policy, "name", "policy"), "suites": list(suites),
             "cells": [c.label for c in cells], "trials": trials, "seed": seed, "workers": workers,
             "max_steps": max_steps, "seconds": round(time.time() - t0, 1), "chunk_len": policy.chunk_len}
