@@ -11,6 +11,10 @@
            val: the validation seeds), episode keys as the evaluator's (rollout.episode_keys)
   flops    the train step's steps/s (median after warm-up), its matmul FLOPs
            (benchmarks/train_step.forward_flops, 3F per step) and the fraction of the bf16 peak
+  probe    does the trained policy read its image (evaluation/image_probe.py, on the MuJoCo C twin,
+           validation seeds): per --probe_tasks task, the first chunk against the expert's across
+           layouts (R^2) and the chunk's change when the images, or the proprio, are rolled across
+           envs mid-approach; tasks until --probe_s is spent
 
   python benchmarks/gpu_recipe.py --platform gpu --out $OUT/recipe.json           # the GPU run (<= 9 min)
   python benchmarks/gpu_recipe.py --quick --out /tmp/recipe.json                  # CPU rehearsal (< 3 min):
@@ -48,6 +52,9 @@ def parse_args(argv=None):
                    help="suite:episodes_per_task,... in the one eval batch (default ood_env:20,ood_tasks:60,real:40, in batches of --eval_batch; "
                         "quick: real:2,ood_env:1)")
     p.add_argument("--eval_batch", type=int, default=240, help="envs per eval batch (one program for all)")
+    p.add_argument("--probe_s", type=float, default=None, help="the image probe's budget (0: skip it)")
+    p.add_argument("--probe_tasks", default="pick_block_away,pick_ball_left,pick_rock_right,stack_block_on_block2")
+    p.add_argument("--probe_envs", type=int, default=None, help="layouts per probed task")
     p.add_argument("--eval_stream", choices=["eval", "val"], default="eval",
                    help="eval: the final evaluation seeds (config.eval.seed); val: the validation seeds (choose recipes there)")
     p.add_argument("--seed", type=int, default=7)
@@ -60,6 +67,8 @@ def parse_args(argv=None):
     a.collect_episodes = d(a.collect_episodes, 2, 200)
     a.train_s, a.train_steps = d(a.train_s, 40, 200), d(a.train_steps, 4, 6000)
     a.eval_s = d(a.eval_s, 40, 200)
+    a.probe_s = d(a.probe_s, 60, 45)
+    a.probe_envs = d(a.probe_envs, 4, 16)
     a.eval_suites = d(a.eval_suites, "real:2,ood_env:1", "ood_env:20,ood_tasks:60,real:40")
     return a
 
@@ -229,6 +238,24 @@ def main(argv=None):
     for sname, r in suites.items():
         log(f"eval {sname}: {r['successes']}/{r['episodes']} = {100 * r['success_rate']:.1f}% "
             f"[{100 * r['ci95'][0]:.1f}, {100 * r['ci95'][1]:.1f}]  {r['per_task']}")
+    # ---- probe: does it read its image (the validation stream's layouts, never the evaluation's)
+    t0 = time.monotonic()
+    if a.probe_s > 0:
+        from evla_jax.evaluation import image_probe
+
+        rows_p = {}
+        pseed = pipeline.val_seed(config)
+        for name_ in [x for x in a.probe_tasks.split(",") if x]:
+            if time.monotonic() - t0 > a.probe_s or (a.tasks and name_ not in a.tasks.split(",")):
+                continue
+            task = sim_tasks.get_task(name_)
+            policy.bind([task.instruction])
+            r = image_probe.reset_probe(policy, task, a.probe_envs, pseed)
+            w = image_probe.swap_probe(policy, task, a.probe_envs, pseed, pre=5)
+            rows_p[name_] = {"reset_cont": r["cont"], "expert_std_mm": r["expert_std_mm"], "swap": w}
+            log(f"probe {name_}: reset R2 {r['cont']['r2']} | mid-approach image roll {w['image_swap_mm']} mm, "
+                f"proprio roll {w['proprio_swap_mm']} mm (chunk {w['cont_mm']} mm)")
+        finish("probe", t0, seed=pseed, envs=a.probe_envs, tasks=rows_p, budget_s=a.probe_s)
     counter.stop()
     print("\n========== gpu_recipe ==========")
     print(f"device {s['device']}  backend {backend}  total {s['total_s']} s  cache {cache}")
