@@ -3,7 +3,9 @@
 Same MJCF, same task logic, same observation as the MJX env (env.py): the layout, the
 action -> joint-target controller, the success predicate, the proprio and the renderer are the
 very jnp functions the MJX env uses (run here under XLA CPU); only the physics integrator is
-MuJoCo C instead of MJX. Data collection and the CPU tests use this path.
+MuJoCo C instead of MJX. Data collection and the CPU tests use this path. `physics` builds the
+model from the same variants as the MJX env's EnvConfig.physics (model.physics_model), so the C twin
+checks a cut's fidelity cheaply (benchmarks/physics_fidelity.py).
 Not jittable (it is a Python object holding numpy state); it knows nothing of models.
 """
 
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from typing import Dict, Optional
 
 import jax
@@ -77,7 +80,7 @@ class CpuEnv:
 
     def __init__(self, task: sim_tasks.Task, num_envs: int, image_size: int = 224, wrist: bool = False,
                  render: bool = True, absolute: bool = False, nthread: Optional[int] = None,
-                 start_jitter: float = 0.0):
+                 start_jitter: float = 0.0, physics: tuple = ()):
         if num_envs < 1:
             raise ValueError(f"num_envs={num_envs}: need at least 1")
         if render and not 8 <= image_size <= 512:
@@ -86,8 +89,11 @@ class CpuEnv:
         if not 0.0 <= start_jitter <= 1.0:
             raise ValueError(f"start_jitter={start_jitter}: use 0 (the layout's start pose) .. 1")
         self.start_jitter = float(start_jitter)
-        self.model = sim_model.load_model()
+        # physics: the MJX env's variants (EnvConfig.physics, model.physics_model); () is the scene as built
+        self.physics = tuple(physics)
+        self.model, self.substeps = sim_model.physics_model(self.physics)
         self.info = sim_model.scene_info()
+        self.physics_s = 0.0  # wall time of the last step's MuJoCo C rollout (informative)
         self.spec = sim_tasks.batch_spec(task, num_envs)
         self._reset, self._post, self._ex_init, self._ex_act = _task_fns()
         self._ctrl = _controller(absolute)
@@ -169,16 +175,18 @@ class CpuEnv:
                              "[dx, dy, dz, droll, dpitch, dyaw, gripper(1=open)]")
         q_new, ctrl = self._ctrl(self.q_cmd, action)
         self.q_cmd = np.asarray(q_new)
-        S, dt = self.info.substeps, self.model.opt.timestep
+        S, dt = self.substeps, self.model.opt.timestep
         times = self.time + dt * np.arange(S)
         mocap = np.stack([self._mover(t) for t in times], 1)  # a parked mover has amplitude 0
         control = np.concatenate([np.broadcast_to(np.asarray(ctrl, np.float64)[:, None], (self.n, S, self.model.nu)),
                                   mocap], -1)
         # a cold solver start every control step keeps episodes independent of thread scheduling
+        t0 = time.perf_counter()
         state, _ = self._pool.rollout(self.model, self._datas, self._state, control,
                                       control_spec=CONTROL_SPEC, nstep=S, skip_checks=False,
                                       initial_warmstart=np.zeros((self.n, self.model.nv)))
         self._state = np.array(state[:, -1])
+        self.physics_s = time.perf_counter() - t0
         self.time += S * dt
         self.t += 1
         obs = self._observe()

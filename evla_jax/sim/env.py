@@ -49,8 +49,7 @@ class EnvConfig:
     absolute: bool = False
     render_chunk: int = 256  # envs rendered at once (ray casting holds [pixels, geoms] per env)
     # physics cuts to measure (benchmarks/gpu_sim_profile.py): ((name, value), ...) of
-    # "iterations", "ls_iterations" (solver), "substeps" (per 0.1 s control step: timestep 0.1 / n),
-    # "contact" ("all" | "no_distractors": the distractors' geoms leave the contype/conaffinity pairs)
+    # model.PHYSICS_OPTIONS, built by model.physics_model (cpu_env.CpuEnv(physics=...) the same)
     physics: tuple = ()
 
     def __post_init__(self):
@@ -76,37 +75,8 @@ class EnvState:
     task: sim_tasks.TaskSpec
 
 
-PHYSICS_OPTIONS = ("iterations", "ls_iterations", "substeps", "contact")
-
-
-@functools.lru_cache(maxsize=None)
-def physics_model(physics: tuple = ()):
-    """(MjModel, substeps per control step) of the scene with `physics` options applied (a copy)."""
-    import copy
-
-    m = sim_model.load_model()
-    opts = dict(physics)
-    substeps = sim_model.scene_info().substeps
-    if not opts:
-        return m, substeps
-    m = copy.copy(m)
-    if "iterations" in opts:
-        m.opt.iterations = int(opts["iterations"])
-    if "ls_iterations" in opts:
-        m.opt.ls_iterations = int(opts["ls_iterations"])
-    if "substeps" in opts:
-        substeps = int(opts["substeps"])
-        if substeps < 1:
-            raise ValueError(f"substeps={substeps}: need >= 1")
-        m.opt.timestep = 1.0 / sim_model.CONTROL_HZ / substeps
-    contact = opts.get("contact", "all")
-    if contact == "no_distractors":  # 30 of the 54 candidate pairs (fingers / objects x distractors)
-        for b in sim_model.DISTRACTORS:
-            for g in range(m.body_geomadr[m.body(b).id], m.body_geomadr[m.body(b).id] + m.body_geomnum[m.body(b).id]):
-                m.geom_contype[g] = m.geom_conaffinity[g] = 0
-    elif contact != "all":
-        raise ValueError(f"contact={contact!r}: use 'all' or 'no_distractors'")
-    return m, substeps
+PHYSICS_OPTIONS = sim_model.PHYSICS_OPTIONS
+physics_model = sim_model.physics_model  # (MjModel, substeps) of a variant: the C twin builds the same
 
 
 @functools.lru_cache(maxsize=None)

@@ -2,11 +2,13 @@
 
 Everything here is read from `assets/scene.xml`, so the physics (MuJoCo C and MJX), the
 kinematics, the renderer and the task logic agree on one model. This file only loads and
-indexes; it holds no task logic and no stepping.
+indexes, and builds the physics variants (`physics_model`: solver iterations, substeps, contact
+pairs; a copy of the model, the same for MJX and MuJoCo C); it holds no task logic and no stepping.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import os
@@ -129,6 +131,45 @@ def scene_info() -> SceneInfo:
         chain_axis=np.array(m.jnt_axis[arm_j]),
         eef_pos=np.array(m.site_pos[eef]), eef_quat=np.array(m.site_quat[eef]),
     )
+
+
+# Physics variants (benchmarks/gpu_sim_profile.py, benchmarks/physics_fidelity.py): ((name, value), ...) of
+# "iterations", "ls_iterations" (solver), "substeps" (per 0.1 s control step: timestep 0.1 / n),
+# "contact" ("all" | "no_distractors": the distractors' geoms leave the contype/conaffinity pairs)
+PHYSICS_OPTIONS = ("iterations", "ls_iterations", "substeps", "contact")
+
+
+@functools.lru_cache(maxsize=None)
+def physics_model(physics: tuple = ()) -> Tuple[mujoco.MjModel, int]:
+    """(MjModel, substeps per control step) of the scene with `physics` options applied (a copy;
+    `()` gives the cached scene model itself). Used by MJX (env.py) and MuJoCo C (cpu_env.py) alike."""
+    m = load_model()
+    opts = dict(physics)
+    bad = set(opts) - set(PHYSICS_OPTIONS)
+    if bad:
+        raise ValueError(f"physics options {sorted(bad)}: use {PHYSICS_OPTIONS}")
+    substeps = scene_info().substeps
+    if not opts:
+        return m, substeps
+    m = copy.copy(m)
+    if "iterations" in opts:
+        m.opt.iterations = int(opts["iterations"])
+    if "ls_iterations" in opts:
+        m.opt.ls_iterations = int(opts["ls_iterations"])
+    if "substeps" in opts:
+        substeps = int(opts["substeps"])
+        if substeps < 1:
+            raise ValueError(f"substeps={substeps}: need >= 1")
+        m.opt.timestep = 1.0 / CONTROL_HZ / substeps
+    contact = opts.get("contact", "all")
+    if contact == "no_distractors":  # 30 of the 54 candidate pairs (fingers / objects x distractors)
+        for b in DISTRACTORS:
+            first = m.body_geomadr[m.body(b).id]
+            for g in range(first, first + m.body_geomnum[m.body(b).id]):
+                m.geom_contype[g] = m.geom_conaffinity[g] = 0
+    elif contact != "all":
+        raise ValueError(f"contact={contact!r}: use 'all' or 'no_distractors'")
+    return m, substeps
 
 
 def parked_qpos() -> np.ndarray:
