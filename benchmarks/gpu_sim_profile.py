@@ -33,8 +33,12 @@ import time
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 BUDGET = {"render": 30, "ik": 10, "success": 10, "control": 10, "rollout": 160, "physics": 100}
-VARIANTS = ("base:", "cut:iterations=4,ls_iterations=4,substeps=12,contact=no_distractors",
-            "it4:iterations=4,ls_iterations=4", "sub12:substeps=12", "nodistr:contact=no_distractors")
+# ordered by what is left to learn: the cut (12 substeps, distractor contacts off) ran at 16.7k
+# env-steps/s on an H200 but is not faithful on MuJoCo C (benchmarks/results/physics_fidelity_cpu.md:
+# 12 substeps soften the grasp below the contacts' 10 ms time constant, distractors without contacts
+# fall through the board); 4 solver iterations and 20 substeps keep the expert at 100% there
+VARIANTS = ("base:", "it4:iterations=4,ls_iterations=4", "cut20:iterations=4,ls_iterations=4,substeps=20",
+            "sub20:substeps=20", "cut:iterations=4,ls_iterations=4,substeps=12,contact=no_distractors")
 
 
 def parse_args(argv=None):
@@ -45,7 +49,7 @@ def parse_args(argv=None):
     p.add_argument("--n", type=int, nargs="+", default=None, help="env counts (gpu: 4096 1024)")
     p.add_argument("--sizes", type=int, nargs="+", default=None, help="image sizes (64 128)")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS))
-    p.add_argument("--check", nargs="+", default=["cut"],
+    p.add_argument("--check", nargs="+", default=["cut20"],
                    help="variants also checked by expert success and MJX vs MuJoCo C (base: 100%%, 0.38 mm)")
     p.add_argument("--rollout_steps", type=int, default=None, help="episode cap in the rollout stage (gpu 20)")
     p.add_argument("--reps", type=int, default=None)
