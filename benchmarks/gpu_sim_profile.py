@@ -169,8 +169,10 @@ def stage_small(a, rec, budget, what):
         rec.add(dict(stage=what, n=n, first_s=first, ms=dt * 1e3, per_env_us=dt / n * 1e6))
 
 
-def _agree(a, cfg, steps=20):
-    """MJX (variant cfg) vs MuJoCo C (the scene as is) on the MJX expert's actions: max eef drift (m)."""
+def _agree(a, cfg, steps=20, same_physics=False):
+    """MJX (variant cfg) vs MuJoCo C on the MJX expert's actions: max eef drift (m). MuJoCo C runs the
+    scene as built (the variant's distance from the twin), or with the variant's own options
+    (same_physics: MJX's agreement with MuJoCo C on the same physics)."""
     import jax
     import numpy as np
 
@@ -182,7 +184,7 @@ def _agree(a, cfg, steps=20):
     rec, _ = jax.device_get(prog(keys, jax.random.split(jax.random.key(12), 1), tasks.batch_spec(task, 1)))
     acts = np.array(rec["action"][:, 0])
     acts[:, 6] = (1.0 - acts[:, 6]) / 2.0  # back from LIBERO's gripper
-    c = cpu_env.CpuEnv(task, 1, render=False, nthread=1)
+    c = cpu_env.CpuEnv(task, 1, render=False, nthread=1, physics=tuple(cfg.physics) if same_physics else ())
     obs = c.reset(keys)
     drift = []
     for t in range(steps):
@@ -239,6 +241,8 @@ def stage_physics(a, rec, budget):
                        expert_failed_tasks=[k for k, v in rates.items() if v < 1.0][:20])
         if name in a.check and time.monotonic() < deadline:
             row["mjx_vs_c_max_eef_m"] = _agree(a, cfg, 4 if a.quick else 20)
+            if opts:
+                row["mjx_vs_c_same_physics_max_eef_m"] = _agree(a, cfg, 4 if a.quick else 20, same_physics=True)
         row["seconds"] = time.perf_counter() - t0
         est = max(est or 0.0, row["seconds"])
         if len(row) > 6:
