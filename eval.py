@@ -61,6 +61,8 @@ _VIDEOS = flags.DEFINE_integer("videos", 2, "Sample episodes per cell saved as g
 _OUT = flags.DEFINE_string("out", None, "Folder for run folders (default: <the checkpoint's run folder>/eval, else <workdir>/eval).")
 _NAME = flags.DEFINE_string("name", None, "Run folder name (default eval_<time>).")
 _LIBERO = flags.DEFINE_string("libero_suites", "libero_spatial", "LIBERO suites (benchmark=libero).")
+_LORDER = flags.DEFINE_enum("libero_order", "trial", ["trial", "task"], "LIBERO job order: trial 0 of every "
+                             "task, then trial 1, ... (a cut run is a balanced sample), or OFT's task by task.")
 _LTASKS = flags.DEFINE_string("libero_tasks", "", "Comma-separated task indices of each LIBERO suite (default: all).")
 _TRIALS = flags.DEFINE_integer("trials", 50, "LIBERO trials per task.", lower_bound=1)
 _WORKERS = flags.DEFINE_integer("workers", 0, "LIBERO worker processes (0: one per core).", lower_bound=0)
@@ -140,7 +142,7 @@ def main(argv):
                                 ensemblers=parse_ensemblers(_ENS.value or "adahorizon"),
                                 seed=seeds[0] if seeds else eval_seed(cfg), tasks=ltasks,
                                 workers=_WORKERS.value or None, out_dir=out, name=name, step=_STEP.value,
-                                log_path=os.path.join(out, name, "episodes_log.jsonl"))
+                                log_path=os.path.join(out, name, "episodes_log.jsonl"), order=_LORDER.value)
         print(res["summary"])
         print(f"reports: {res['run_dir']}")
         return

@@ -312,11 +312,13 @@ class _EpisodeLog:
 
 def run_suite(policy, suite: str, cell, ensembler, pool: _Pool, trials: int = 50, seed: int = 7,
               tasks: Sequence[int] | None = None, max_steps: int | None = None, videos: int = 0,
-              progress: bool = True, task_offset: int = 0, skip=(), on_record=None):
+              progress: bool = True, task_offset: int = 0, skip=(), on_record=None, order: str = "task"):
     """One suite, one ensembler: every (task, trial) job over the pool's worker processes.
     Returns (records, horizon counts "K", videos). Task ids for the policy are task_offset + task index.
     `skip`: (task name, trial) pairs already done (a resumed run); `on_record(rec)` is called as each
-    episode ends (the episode log)."""
+    episode ends (the episode log). `order`: "task" runs a task's trials together (OFT's order, one
+    env build a task per worker), "trial" runs trial 0 of every task, then trial 1, ... (any prefix
+    of a long run is a balanced sample of the suite; a worker rebuilds its env at each task change)."""
     import jax
     import jax.numpy as jnp
     from tqdm.auto import tqdm
@@ -327,7 +329,11 @@ def run_suite(policy, suite: str, cell, ensembler, pool: _Pool, trials: int = 50
     task_ids = list(range(len(names))) if tasks is None else list(tasks)
     limit = min(MAX_STEPS[suite], max_steps or MAX_STEPS[suite])
     skip = set(skip)
-    jobs = collections.deque((t, i) for t in task_ids for i in range(trials) if (names[t], i) not in skip)
+    if order not in ("task", "trial"):
+        raise ValueError(f"order={order!r}: use 'task' (OFT's) or 'trial' (balanced prefixes)")
+    pairs = ([(t, i) for t in task_ids for i in range(trials)] if order == "task"
+             else [(t, i) for i in range(trials) for t in task_ids])
+    jobs = collections.deque((t, i) for t, i in pairs if (names[t], i) not in skip)
     if not jobs:
         return [], np.zeros(policy.chunk_len, np.int64), []
     W = len(pool.conns)
@@ -435,7 +441,7 @@ def run_libero(policy, suites: Sequence[str] = ("libero_spatial",), trials: int 
                ensemblers: Sequence = ("adahorizon",), seed: int = 7, workers: int | None = None,
                out_dir: str | None = None, name: str | None = None, step: int | None = None,
                tasks: Sequence[int] | None = None, max_steps: int | None = None, videos: int = 1,
-               progress: bool = True, jpeg: bool = True, log_path: str | None = None) -> dict:
+               progress: bool = True, jpeg: bool = True, log_path: str | None = None, order: str = "task") -> dict:
     """Evaluate `policy` (a Policy, or a checkpoint folder for load_policy) on LIBERO suites with
     each ensembler; reports as the sim sweep's (report.py) when `out_dir` is given. `log_path`: the
     episode log (module docstring), resumed when it exists."""
@@ -478,7 +484,7 @@ def run_libero(policy, suites: Sequence[str] = ("libero_spatial",), trials: int 
                 ens = make({"name": c.ensembler, **dict(c.options)})[0]
                 r, h, v = run_suite(policy, s, c.label, ens, pool, trials=trials, seed=seed, tasks=tasks,
                                     max_steps=max_steps, videos=videos, progress=progress, task_offset=offsets[s],
-                                    skip=done[(s, c.label)], on_record=log.write if log else None)
+                                    skip=done[(s, c.label)], on_record=log.write if log else None, order=order)
                 records += r
                 vids += v
                 horizons[c.label] = horizons.get(c.label, 0) + h

@@ -123,3 +123,37 @@ def test_worker_moves_the_arm_as_commanded(monkeypatch):
         pool.close()
     assert o["proprio"][0] > o0["proprio"][0] + 0.02
     assert o["proprio"][6] < o0["proprio"][6]  # fingers closing
+
+
+class _FakePool:
+    """A pool whose env ends every episode at its first step; it records the resets it was sent."""
+
+    def __init__(self, n):
+        self.conns, self.resets, self.pending = [None] * n, [], [None] * n
+
+    def send(self, i, msg):
+        if msg[0] == "reset":
+            self.resets.append(tuple(msg[1:]))
+        self.pending[i] = msg[0] == "step"
+
+    def recv(self, i):
+        obs = {"image": np.zeros((libero.RESOLUTION,) * 2 + (3,), np.uint8), "proprio": np.zeros(8, np.float32)}
+        return obs, bool(self.pending[i])
+
+
+@pytest.mark.parametrize("order,want", [("task", [(0, 0), (0, 1), (1, 0), (1, 1)]),
+                                        ("trial", [(0, 0), (1, 0), (0, 1), (1, 1)])])
+def test_job_order_and_skip(order, want):
+    require(NO_LIBERO is None, f"LIBERO does not import ({NO_LIBERO})")
+    from evla_jax.actions.registry import get_ensembler
+
+    names = libero.suite_tasks("libero_spatial")[0]
+    policy = P.ZeroPolicy()
+    policy.bind(libero.suite_tasks("libero_spatial")[1])
+    pool = _FakePool(1)
+    recs, _, _ = libero.run_suite(policy, "libero_spatial", "ar", get_ensembler("ar"), pool, trials=2, tasks=[0, 1],
+                                  progress=False, order=order, skip={(names[1], 0)})
+    assert pool.resets == [j for j in want if j != (1, 0)]  # the skipped (task, trial) is not run
+    assert [(r["task"], r["episode"]) for r in recs] == [(names[t], i) for t, i in want if (t, i) != (1, 0)]
+    with pytest.raises(ValueError, match="order='random'"):
+        libero.run_suite(policy, "libero_spatial", "ar", get_ensembler("ar"), pool, trials=1, order="random")
