@@ -260,6 +260,24 @@ def _log_header(policy, suites, cells, trials, seed, max_steps, tasks) -> dict:
                        "tasks": None if tasks is None else [int(t) for t in tasks]}}
 
 
+def log_records(path: str) -> tuple:
+    """(header, records) of an episode log, whatever its settings (a cut last line dropped)."""
+    import json
+
+    with open(path) as f:
+        lines = [x for x in f.read().split("\n") if x.strip()]
+    rows = []
+    for i, line in enumerate(lines):
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i < len(lines) - 1:
+                raise ValueError(f"episode log {path} line {i + 1} is not JSON")
+    if not rows or "header" not in rows[0]:
+        raise ValueError(f"{path} is not a LIBERO episode log (its first line has no header)")
+    return rows[0]["header"], [r for r in rows[1:] if "task" in r]
+
+
 def read_log(path: str, header: dict) -> list:
     """The records of an episode log written by an earlier run with the same settings (`header`,
     _log_header's); [] when there is none. A last line cut mid-write (the run was killed) is
@@ -499,3 +517,22 @@ def run_libero(policy, suites: Sequence[str] = ("libero_spatial",), trials: int 
     run_dir = report.write_report(out_dir, result, name) if out_dir else None
     return {"summary": report.markdown(records), "records": records, "per_cell": report.summarize(records),
             "run_dir": run_dir, "meta": meta}
+
+
+def main(argv=None) -> None:
+    """python -m evla_jax.evaluation.libero --log RUN/episodes_log.jsonl: the success table of an
+    evaluation's episode log, finished or not (Wilson intervals, per task)."""
+    import argparse
+
+    from evla_jax.evaluation import report
+
+    ap = argparse.ArgumentParser(description=main.__doc__)
+    ap.add_argument("--log", required=True)
+    a = ap.parse_args(argv)
+    header, records = log_records(a.log)
+    print(f"{a.log}: {len(records)} episodes; settings {header}")
+    print(report.markdown(records))
+
+
+if __name__ == "__main__":
+    main()

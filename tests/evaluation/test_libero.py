@@ -59,7 +59,7 @@ def _header(**kw):
     return libero._log_header(**a)
 
 
-def test_episode_log_roundtrip_cut_line_and_other_settings(tmp_path):
+def test_episode_log_roundtrip_cut_line_and_other_settings(tmp_path, capsys):
     path = str(tmp_path / "run" / "episodes_log.jsonl")
     h = _header()
     assert libero.read_log(path, h) == []  # no log yet
@@ -72,6 +72,10 @@ def test_episode_log_roundtrip_cut_line_and_other_settings(tmp_path):
     with open(path, "a") as f:
         f.write('{"suite": "libero_spatial", "cell": "ar", "ta')  # killed mid-write: the cut line is dropped
     assert libero.read_log(path, h) == recs
+    assert libero.log_records(path) == (h["header"], recs)
+    libero.main(["--log", path])  # the table of a cut log: 1 success of 2
+    out = capsys.readouterr().out
+    assert "2 episodes" in out and "50.0 [9.5, 90.5] (n=2)" in out  # Wilson's 95% interval of 1 / 2
     with pytest.raises(ValueError, match=r"other settings \{'trials': \(2, 5\)\}.*another --name"):
         libero.read_log(path, _header(trials=5))
     with open(path, "w") as f:
