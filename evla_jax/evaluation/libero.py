@@ -450,9 +450,19 @@ def run_suite(policy, suite: str, cell, ensembler, pool: _Pool, trials: int = 50
                 cs = control.restart(groups, cs, restart, new_task)
                 last_task = [j[0] if j else None for j in job]
             t += 1
+    except KeyboardInterrupt:  # Ctrl-C: the finished episodes (and their videos) go to the report
+        raise Interrupted((records, hist, vids)) from None
     finally:
         bar.close()
     return records, hist, vids
+
+
+class Interrupted(Exception):
+    """Ctrl-C inside run_suite; .partial = (records, horizon counts, videos) of the finished episodes."""
+
+    def __init__(self, partial):
+        super().__init__("interrupted")
+        self.partial = partial
 
 
 def run_libero(policy, suites: Sequence[str] = ("libero_spatial",), trials: int = 50,
@@ -492,7 +502,10 @@ def run_libero(policy, suites: Sequence[str] = ("libero_spatial",), trials: int 
     done = collections.defaultdict(set)
     for r in records:
         done[(r["suite"], r["cell"])].add((r["task"], int(r["episode"])))
+    interrupted = False
     for s in suites:
+        if interrupted:
+            break
         n_jobs = trials * (len(tasks) if tasks is not None else len(suite_tasks(s)[0]))
         if all(len(done[(s, c.label)]) >= n_jobs for c in cells):
             continue  # every episode of this suite is in the resumed log
@@ -500,19 +513,28 @@ def run_libero(policy, suites: Sequence[str] = ("libero_spatial",), trials: int 
         try:
             for c in cells:
                 ens = make({"name": c.ensembler, **dict(c.options)})[0]
-                r, h, v = run_suite(policy, s, c.label, ens, pool, trials=trials, seed=seed, tasks=tasks,
-                                    max_steps=max_steps, videos=videos, progress=progress, task_offset=offsets[s],
-                                    skip=done[(s, c.label)], on_record=log.write if log else None, order=order)
+                try:
+                    r, h, v = run_suite(policy, s, c.label, ens, pool, trials=trials, seed=seed, tasks=tasks,
+                                        max_steps=max_steps, videos=videos, progress=progress,
+                                        task_offset=offsets[s], skip=done[(s, c.label)],
+                                        on_record=log.write if log else None, order=order)
+                except Interrupted as e:
+                    (r, h, v), interrupted = e.partial, True
+                    print("interrupted: the report keeps the finished episodes"
+                          + (f"; rerun the same command to resume {log_path}" if log_path else ""), file=sys.stderr)
                 records += r
                 vids += v
                 horizons[c.label] = horizons.get(c.label, 0) + h
+                if interrupted:
+                    break
         finally:
             pool.close()
     if log is not None:
         log.close()
     meta = {"benchmark": "libero", "policy": getattr(policy, "name", "policy"), "suites": list(suites),
             "cells": [c.label for c in cells], "trials": trials, "seed": seed, "workers": workers,
-            "max_steps": max_steps, "seconds": round(time.time() - t0, 1), "chunk_len": policy.chunk_len}
+            "max_steps": max_steps, "seconds": round(time.time() - t0, 1), "chunk_len": policy.chunk_len,
+            "interrupted": interrupted}
     result = sweep.SweepResult(records, horizons, [], vids, meta)
     run_dir = report.write_report(out_dir, result, name) if out_dir else None
     return {"summary": report.markdown(records), "records": records, "per_cell": report.summarize(records),

@@ -140,7 +140,12 @@ class _FakePool:
             self.resets.append(tuple(msg[1:]))
         self.pending[i] = msg[0] == "step"
 
+    def close(self):
+        pass
+
     def recv(self, i):
+        if self.pending[i] and len(self.resets) > getattr(self, "stop_after", 10 ** 9):
+            raise KeyboardInterrupt  # Ctrl-C while the next episode runs
         obs = {"image": np.zeros((libero.RESOLUTION,) * 2 + (3,), np.uint8), "proprio": np.zeros(8, np.float32)}
         return obs, bool(self.pending[i])
 
@@ -161,3 +166,19 @@ def test_job_order_and_skip(order, want):
     assert [(r["task"], r["episode"]) for r in recs] == [(names[t], i) for t, i in want if (t, i) != (1, 0)]
     with pytest.raises(ValueError, match="order='random'"):
         libero.run_suite(policy, "libero_spatial", "ar", get_ensembler("ar"), pool, trials=1, order="random")
+
+
+def test_ctrl_c_keeps_the_finished_episodes_in_the_report(tmp_path, monkeypatch):
+    require(NO_LIBERO is None, f"LIBERO does not import ({NO_LIBERO})")
+    pool = _FakePool(1)
+    pool.stop_after = 2  # two episodes end, the third is interrupted
+
+    monkeypatch.setattr(libero, "_Pool", lambda *a, **k: pool)
+    monkeypatch.setattr(libero, "check_gl", lambda: "egl")
+    log = str(tmp_path / "cut" / "episodes_log.jsonl")
+    res = libero.run_libero(P.ZeroPolicy(), suites=["libero_spatial"], trials=2, tasks=[0, 1], ensemblers=["ar"],
+                            out_dir=str(tmp_path), name="cut", progress=False, log_path=log, order="trial")
+    names = libero.suite_tasks("libero_spatial")[0]
+    assert [(r["task"], r["episode"]) for r in res["records"]] == [(names[0], 0), (names[1], 0)]
+    assert res["meta"]["interrupted"] and os.path.exists(os.path.join(res["run_dir"], "results.md"))
+    assert len(libero.log_records(log)[1]) == 2  # and the log holds them for a resume
