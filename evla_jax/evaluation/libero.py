@@ -550,10 +550,18 @@ def main(argv=None) -> None:
 
     ap = argparse.ArgumentParser(description=main.__doc__)
     ap.add_argument("--log", required=True)
+    ap.add_argument("--report", action="store_true", help="also write results.md, episodes.json and plots beside the log")
     a = ap.parse_args(argv)
     header, records = log_records(a.log)
     print(f"{a.log}: {len(records)} episodes; settings {header}")
     print(report.markdown(records))
+    if a.report:
+        from evla_jax.evaluation import sweep
+
+        run = os.path.dirname(os.path.abspath(a.log))
+        meta = dict(header, episodes=len(records), from_log=a.log)
+        print("report:", report.write_report(os.path.dirname(run), sweep.SweepResult(records, {}, [], [], meta),
+                                              os.path.basename(run)))
 
 
 if __name__ == "__main__":

@@ -64,7 +64,9 @@ def test_episode_log_roundtrip_cut_line_and_other_settings(tmp_path, capsys):
     h = _header()
     assert libero.read_log(path, h) == []  # no log yet
     log = libero._EpisodeLog(path, h, fresh=True)
-    recs = [{"suite": "libero_spatial", "cell": "ar", "task": "t0", "episode": i, "success": i == 1} for i in range(2)]
+    recs = [{"suite": "libero_spatial", "sim_suite": "libero_spatial", "task": "t0", "instruction": "t0",
+             "cell": "ar", "ensembler": "ar", "threshold": None, "seed": 7, "episode": i, "success": i == 1,
+             "length": 3, "max_steps": 3, "queries": 1, "mean_horizon": 3.0} for i in range(2)]
     for r in recs:
         log.write(r)
     log.close()
@@ -76,6 +78,8 @@ def test_episode_log_roundtrip_cut_line_and_other_settings(tmp_path, capsys):
     libero.main(["--log", path])  # the table of a cut log: 1 success of 2
     out = capsys.readouterr().out
     assert "2 episodes" in out and "50.0 [9.5, 90.5] (n=2)" in out  # Wilson's 95% interval of 1 / 2
+    libero.main(["--log", path, "--report"])  # the report beside the log
+    assert "50.0 [9.5, 90.5]" in (tmp_path / "run" / "results.md").read_text()
     with pytest.raises(ValueError, match=r"other settings \{'trials': \(2, 5\)\}.*another --name"):
         libero.read_log(path, _header(trials=5))
     with open(path, "w") as f:
