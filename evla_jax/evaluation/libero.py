@@ -30,6 +30,7 @@ unset and names the package to install when neither is there.
 from __future__ import annotations
 
 import collections
+import json
 import math
 import multiprocessing as mp
 import os
@@ -261,9 +262,8 @@ def _log_header(policy, suites, cells, trials, seed, max_steps, tasks) -> dict:
 
 
 def log_records(path: str) -> tuple:
-    """(header, records) of an episode log, whatever its settings (a cut last line dropped)."""
-    import json
-
+    """(header, records) of an episode log, whatever its settings (a last line cut mid-write, the
+    run killed, is dropped)."""
     with open(path) as f:
         lines = [x for x in f.read().split("\n") if x.strip()]
     rows = []
@@ -271,8 +271,8 @@ def log_records(path: str) -> tuple:
         try:
             rows.append(json.loads(line))
         except json.JSONDecodeError:
-            if i < len(lines) - 1:
-                raise ValueError(f"episode log {path} line {i + 1} is not JSON")
+            if i < len(lines) - 1:  # only the last line may be cut short
+                raise ValueError(f"episode log {path} line {i + 1} is not JSON: delete the log or pass another --name")
     if not rows or "header" not in rows[0]:
         raise ValueError(f"{path} is not a LIBERO episode log (its first line has no header)")
     return rows[0]["header"], [r for r in rows[1:] if "task" in r]
@@ -280,47 +280,28 @@ def log_records(path: str) -> tuple:
 
 def read_log(path: str, header: dict) -> list:
     """The records of an episode log written by an earlier run with the same settings (`header`,
-    _log_header's); [] when there is none. A last line cut mid-write (the run was killed) is
-    dropped; a log of other settings is an error that names the fix."""
-    if not os.path.exists(path):
+    _log_header's); [] when there is none. A log of other settings is an error that names the fix."""
+    if not os.path.exists(path) or os.path.getsize(path) == 0:
         return []
-    with open(path) as f:
-        lines = f.read().split("\n")
-    import json
-
-    rows = []
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            if i < len(lines) - 2:  # only the last line may be cut short
-                raise ValueError(f"episode log {path} line {i + 1} is not JSON: delete the log or pass another --name")
-    if not rows:
-        return []
-    if rows[0] != header:
-        was = rows[0].get("header", rows[0])
+    was, records = log_records(path)
+    if was != header["header"]:
         diff = {k: (was.get(k), v) for k, v in header["header"].items() if was.get(k) != v}
         raise ValueError(f"episode log {path} was written with other settings {diff} (was, now): rerun with "
                          f"those settings to resume it, or pass another --name")
-    return [r for r in rows[1:] if "task" in r]
+    return records
 
 
 class _EpisodeLog:
     """Append-only JSON lines: the header, then one record per finished episode, flushed each time."""
 
     def __init__(self, path: str, header: dict, fresh: bool):
-        import json
-
-        self._json = json
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         self.f = open(path, "w" if fresh else "a")
         if fresh:
             self.write(header)
 
     def write(self, row: dict):
-        self.f.write(self._json.dumps(row) + "\n")
+        self.f.write(json.dumps(row) + "\n")
         self.f.flush()
         os.fsync(self.f.fileno())
 
